@@ -67,21 +67,25 @@ def draw_noise(key: jax.Array, cfg: PolicyConfig, batch: int, num_samples: int) 
     return Noise(jax.random.normal(init_key, shape), jax.random.normal(step_key, (cfg.diffusion_steps, *shape)))
 
 
-@contextlib.contextmanager
-def _precision(precision: str):
+def _precision_setting(precision: str) -> tuple:
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
-    with jax.default_matmul_precision(PRECISIONS[precision][1]):
+    return PRECISIONS[precision]
+
+
+@contextlib.contextmanager
+def _precision(precision: str):
+    with jax.default_matmul_precision(_precision_setting(precision)[1]):
         yield
 
 
 def _model(cfg: PolicyConfig, precision: str) -> NavDP:
-    return NavDP(cfg, dtype=PRECISIONS[precision][0])
+    return NavDP(cfg, dtype=_precision_setting(precision)[0])
 
 
 def cast_params(params, precision: str):
     """Parameters in the compute dtype of ``precision`` (do it once, outside the hot loop)."""
-    dtype = PRECISIONS[precision][0]
+    dtype = _precision_setting(precision)[0]
     return jax.tree.map(lambda p: p.astype(dtype), params)
 
 

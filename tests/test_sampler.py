@@ -1,0 +1,106 @@
+"""Sampler structure (KV caching, noise replay) and the chain log-likelihood (tiny config)."""
+import numpy as np
+import pytest
+import jax
+import jax.numpy as jnp
+
+from jaxnav import diffusion, sampler
+from jaxnav.config import tiny
+from jaxnav.model.navdp import NavDP, init_params
+
+CFG = tiny()
+B, G = 2, 3
+
+
+@pytest.fixture(scope="module")
+def setup():
+    params = init_params(CFG, jax.random.key(0))
+    k_img, k_goal, k_noise = jax.random.split(jax.random.key(1), 3)
+    s = CFG.image_size
+    obs = sampler.Observation(
+        images=jax.random.uniform(k_img, (B, CFG.memory_size, s, s, 3)),
+        depth=jnp.full((B, s, s, 1), 2.0),
+        goal=jnp.concatenate([jax.random.uniform(k_goal, (B, 2), minval=-3, maxval=3), jnp.ones((B, 1))], -1))
+    noise = sampler.draw_noise(k_noise, CFG, B, G)
+    return params, obs, noise, sampler.sample(params, CFG, obs, noise)
+
+
+def naive_eps(params, memory, goal_embed, x, t):
+    """NavDP's way: conditioning repeated per candidate, keys/values computed for every row."""
+    model = NavDP(CFG)
+    mem = jnp.repeat(memory, G, axis=0)
+    goal = jnp.repeat(goal_embed, G, axis=0)
+    static = model.apply({"params": params}, goal, mem, method=NavDP.static_cond_kv)
+    tkv = model.apply({"params": params}, t, method=NavDP.time_kv)
+    with jax.default_matmul_precision("highest"):
+        eps = model.apply({"params": params}, x.reshape(B * G, *x.shape[2:]), static, tkv, method=NavDP.predict_noise)
+    return eps.reshape(x.shape)
+
+
+def test_cached_conditioning_equals_per_candidate_computation(setup):
+    params, _, _, out = setup
+    for i, t in enumerate(diffusion.make_schedule(CFG.diffusion_steps).timesteps):
+        ref = naive_eps(params, out.memory, out.goal_embed, out.chain.x[:, :, i], int(t))
+        np.testing.assert_allclose(out.chain.eps[:, :, i], ref, atol=1e-5, rtol=0)
+
+
+def test_chain_is_consistent_with_ddpm_steps(setup):
+    _, _, noise, out = setup
+    sched = diffusion.make_schedule(CFG.diffusion_steps)
+    np.testing.assert_array_equal(out.chain.x[:, :, 0], noise.init)
+    for i, t in enumerate(sched.timesteps):
+        nxt = diffusion.step(sched, out.chain.x[:, :, i], out.chain.eps[:, :, i], int(t), noise.steps[i])
+        np.testing.assert_allclose(out.chain.x[:, :, i + 1], nxt, atol=1e-6)
+    np.testing.assert_array_equal(out.actions, out.chain.x[:, :, -1])
+    assert np.all(np.abs(out.actions) <= 1.0)  # the last step returns the clipped x0
+
+
+def test_explicit_noise_replays_and_keys_differ(setup):
+    params, obs, noise, out = setup
+    again = sampler.sample(params, CFG, obs, noise)
+    np.testing.assert_array_equal(again.trajectories, out.trajectories)
+    other = sampler.sample(params, CFG, obs, sampler.draw_noise(jax.random.key(9), CFG, B, G))
+    assert not np.allclose(other.trajectories, out.trajectories)
+
+
+def test_best_is_argmax_critic(setup):
+    out = setup[3]
+    np.testing.assert_array_equal(out.best, np.argmax(out.critic, axis=-1))
+
+
+def test_log_prob_reproduces_sampling_time_values(setup):
+    params, _, _, out = setup
+    for k_prime in (1, 7, CFG.diffusion_steps):
+        lp = sampler.chain_log_prob(params, CFG, out.memory, out.goal_embed, out.chain.x, k_prime=k_prime)
+        assert lp.shape == (B, G, k_prime)
+        np.testing.assert_allclose(lp, out.chain.log_prob[..., -k_prime:], atol=2e-3, rtol=1e-5)
+
+
+def test_log_prob_last_step_is_the_floored_deterministic_step(setup):
+    params, _, _, out = setup
+    lp = sampler.chain_log_prob(params, CFG, out.memory, out.goal_embed, out.chain.x, k_prime=1, std_floor=0.1)
+    d = CFG.predict_size * CFG.action_dim
+    expected = -d * np.log(0.1) - 0.5 * d * np.log(2 * np.pi)  # x_0 equals the mean exactly
+    np.testing.assert_allclose(lp[..., 0], expected, atol=2e-3)
+
+
+def test_log_prob_gradients_reach_top_layers_only_through_them(setup):
+    params, _, _, out = setup
+    top = f"layers_{CFG.decoder_depth - 1}"
+
+    def loss(p):
+        return sampler.chain_log_prob(p, CFG, out.memory, out.goal_embed, out.chain.x).sum()
+
+    grads = jax.grad(loss)(params)
+    for leaf in jax.tree.leaves(grads["decoder"][top]) + jax.tree.leaves(grads["action_head"]):
+        assert np.all(np.isfinite(leaf))
+    assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grads["decoder"][top])) > 0
+    assert float(jnp.abs(grads["action_head"]["kernel"]).sum()) > 0
+    assert all(float(jnp.abs(g).sum()) == 0 for g in jax.tree.leaves(grads["rgbd_encoder"]))
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="k_prime"):
+        sampler.chain_log_prob({}, CFG, None, None, None, k_prime=0)
+    with pytest.raises(ValueError, match="precision"):
+        sampler.cast_params({}, "fp8")

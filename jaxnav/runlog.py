@@ -1,0 +1,153 @@
+"""Run bookkeeping: metrics (JSONL + TensorBoard + PNG plots) and atomic orbax checkpoints."""
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+
+class MetricsLog:
+    """Appends one JSON object per record to ``metrics.jsonl`` and mirrors scalars to TensorBoard."""
+
+    def __init__(self, run_dir, name: str = "metrics.jsonl", tensorboard: bool = True):
+        self.path = Path(run_dir) / name
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+            self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
+
+    def write(self, record: dict, step: int) -> None:
+        record = {k: _plain(v) for k, v in record.items()}
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        if self._tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    self._tb.add_scalar(k, v, step)
+            self._tb.flush()
+
+    def read(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+
+    def truncate(self, keep) -> None:
+        """Keep only the records for which ``keep(record)`` holds (used when resuming)."""
+        kept = [r for r in self.read() if keep(r)]
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        os.replace(tmp, self.path)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _plain(v):
+    if isinstance(v, (np.generic, np.ndarray)) and np.ndim(v) == 0:
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return v
+
+
+def plot_metrics(records: list[dict], keys: list[str], out_png, x: str = "iteration") -> None:
+    """One panel per key against ``x``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in keys if any(isinstance(r.get(k), (int, float)) for r in records)]
+    if not keys:
+        return
+    fig, axes = plt.subplots(len(keys), 1, figsize=(6, 2.2 * len(keys)), squeeze=False)
+    for ax, k in zip(axes[:, 0], keys):
+        pts = [(r[x], r[k]) for r in records if isinstance(r.get(k), (int, float)) and x in r]
+        ax.plot(*zip(*pts), marker="o")
+        ax.set_ylabel(k)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel(x)
+    fig.tight_layout()
+    tmp = Path(out_png).with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, out_png)
+
+
+class WindowedBest:
+    """Tracks the best score smoothed over the last ``window`` evaluations."""
+
+    def __init__(self, window: int = 5, best: float = -math.inf, history=()):
+        self.window = window
+        self.best = best
+        self.history = deque(history, maxlen=window)
+
+    def update(self, score: float) -> bool:
+        """Add a score; True when the smoothed score is a new best."""
+        self.history.append(float(score))
+        smoothed = float(np.mean(self.history))
+        if smoothed > self.best:
+            self.best = smoothed
+            return True
+        return False
+
+    def state(self) -> dict:
+        return {"window": self.window, "best": self.best, "history": list(self.history)}
+
+    @classmethod
+    def from_state(cls, s: dict) -> "WindowedBest":
+        return cls(s["window"], s["best"], s["history"])
+
+
+class Checkpoints:
+    """Orbax checkpoints of a pytree plus JSON metadata, written atomically.
+
+    ``latest`` holds one checkpoint per iteration (the last few kept); ``best`` holds the best
+    parameters so far. Orbax finalises each step from a temporary directory, so a killed
+    writer never leaves a checkpoint that looks complete.
+    """
+
+    def __init__(self, run_dir, max_to_keep: int = 2):
+        import orbax.checkpoint as ocp
+        self._ocp = ocp
+        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+        self.latest = ocp.CheckpointManager(Path(run_dir).resolve() / "checkpoints", options=opts)
+        self.best = ocp.CheckpointManager(Path(run_dir).resolve() / "best",
+                                          options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
+
+    def _save(self, mgr, step: int, tree, meta: dict) -> None:
+        args = self._ocp.args.Composite(tree=self._ocp.args.StandardSave(tree), meta=self._ocp.args.JsonSave(meta))
+        mgr.save(step, args=args, force=True)
+        mgr.wait_until_finished()
+
+    def save(self, step: int, tree, meta: dict) -> None:
+        self._save(self.latest, step, tree, meta)
+
+    def save_best(self, step: int, tree, meta: dict) -> None:
+        self._save(self.best, step, tree, meta)
+
+    def _restore(self, mgr, like, step=None):
+        step = mgr.latest_step() if step is None else step
+        if step is None:
+            return None
+        args = self._ocp.args.Composite(tree=self._ocp.args.StandardRestore(like), meta=self._ocp.args.JsonRestore())
+        out = mgr.restore(step, args=args)
+        return step, out["tree"], out["meta"]
+
+    def restore(self, like, step=None):
+        """(step, tree, meta) of the latest (or given) checkpoint, or None when there is none."""
+        return self._restore(self.latest, like, step)
+
+    def restore_best(self, like):
+        return self._restore(self.best, like)
+
+    def close(self) -> None:
+        self.latest.close()
+        self.best.close()

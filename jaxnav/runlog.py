@@ -84,14 +84,16 @@ def plot_metrics(records: list[dict], keys: list[str], out_png, x: str = "iterat
 class WindowedBest:
     """Tracks the best score smoothed over the last ``window`` evaluations."""
 
-    def __init__(self, window: int = 5, best: float = -math.inf, history=()):
+    def __init__(self, window: int = 5, best: float = -math.inf, history=(), count: int = 0):
         self.window = window
         self.best = best
         self.history = deque(history, maxlen=window)
+        self.count = count  # scores seen so far
 
     def update(self, score: float) -> bool:
         """Add a score; True when the smoothed score is a new best."""
         self.history.append(float(score))
+        self.count += 1
         smoothed = float(np.mean(self.history))
         if smoothed > self.best:
             self.best = smoothed
@@ -99,11 +101,11 @@ class WindowedBest:
         return False
 
     def state(self) -> dict:
-        return {"window": self.window, "best": self.best, "history": list(self.history)}
+        return {"window": self.window, "best": self.best, "history": list(self.history), "count": self.count}
 
     @classmethod
     def from_state(cls, s: dict) -> "WindowedBest":
-        return cls(s["window"], s["best"], s["history"])
+        return cls(s["window"], s["best"], s["history"], s["count"])
 
 
 class Checkpoints:

@@ -1,0 +1,267 @@
+"""GRPO fine-tuning, the paper's Algorithm 1.
+
+Per iteration: pick a rolling window of scenes from the pool; collect episodes with the
+current policy in batched MJX envs, scoring every sampled group with the depth-image reward
+and storing it (memory tokens, goal embedding, chain, rewards, occupancy grids) in the
+disk-backed buffer; run E epochs of jitted GRPO updates, every U minibatches scoring the
+params on a fixed set of buffer observations (fresh samples, no env steps) and keeping the
+best by the score smoothed over a window; start the next iteration from the best.
+
+The run directory holds ``metrics.jsonl`` (one record per iteration), TensorBoard logs,
+``metrics.png``, orbax checkpoints of the trainable state after each iteration
+(``checkpoints/``) and of the best one (``best/``), and ``run.json`` (config and policy
+source: the frozen parameters are rebuilt from it, never duplicated per checkpoint).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxnav import freeze, reward, sampler
+from jaxnav.buffer import GroupBuffer
+from jaxnav.collect import Collector, CollectConfig
+from jaxnav.config import PolicyConfig, policy_preset, to_dict
+from jaxnav.grpo import GRPOConfig
+from jaxnav.runlog import Checkpoints, MetricsLog, WindowedBest, plot_metrics
+from jaxnav.update import UpdateConfig, check_finite, create_train_state, make_update
+
+PLOT_KEYS = ["mean_reward", "success_rate", "best_score", "loss", "approx_kl", "clip_fraction", "zero_spread_fraction"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    policy: str = "navdp"  # policy preset used when no checkpoint is given
+    iterations: int = 8  # M
+    scene_pool: tuple[str, ...] = tuple(f"cluttered-hard:{i}" for i in range(8))
+    window: int = 4  # scenes per iteration, rolling over the pool
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    grpo: GRPOConfig = field(default_factory=GRPOConfig)
+    update: UpdateConfig = field(default_factory=UpdateConfig)
+    reward: reward.RewardConfig = field(default_factory=reward.RewardConfig)
+    eval_every: int = 4  # U: minibatches between best-checkpoint scores
+    eval_groups: int = 64  # fixed buffer observations scored
+    best_window: int = 5  # scores smoothed over this many evaluations
+    seed: int = 0
+
+    def scenes_for(self, iteration: int) -> tuple[str, ...]:
+        """The rolling window of iteration ``iteration``."""
+        n = len(self.scene_pool)
+        return tuple(self.scene_pool[(iteration + j) % n] for j in range(min(self.window, n)))
+
+
+def paper() -> TrainConfig:
+    return TrainConfig()
+
+
+def tiny() -> TrainConfig:
+    """A CPU-sized run: tiny policy, short episodes, two iterations."""
+    return TrainConfig(
+        policy="tiny", iterations=2, scene_pool=tuple(f"cluttered-easy:{i}" for i in range(3)), window=2,
+        collect=CollectConfig(episodes=4, num_envs=4, max_episode_time=4.0, store_every=1, max_ticks=200),
+        grpo=GRPOConfig(lr=1e-3, minibatch_groups=16, epochs=2, capacity_episodes=16),
+        update=UpdateConfig(micro_groups=8), eval_every=2, eval_groups=16, best_window=2)
+
+
+TRAIN_PRESETS = {"paper": paper, "tiny": tiny}
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite reward, loss or score: the run stops, the best checkpoint is kept."""
+
+
+def _keys(seed: int, iteration: int) -> dict:
+    names = ("collect", "update", "score")
+    return dict(zip(names, jax.random.split(jax.random.fold_in(jax.random.key(seed), iteration), len(names))))
+
+
+def make_scorer(policy_cfg: PolicyConfig, cfg: TrainConfig):
+    """Jitted mean reward of fresh samples on stored observations (memory, goal, grids)."""
+
+    @jax.jit
+    def score(params, groups, key):
+        n, g = groups["rewards"].shape
+        noise = sampler.draw_noise(key, policy_cfg, n, g)
+        with jax.default_matmul_precision("highest"):
+            actions, _, _ = sampler.denoise(params, policy_cfg, groups["memory"], groups["goal_embed"], noise)
+        traj_xy = jnp.cumsum(actions / 4.0, axis=-2)[..., :2]
+        terms = jax.vmap(lambda t, goal, occ, infl: reward.reward_terms(t, goal, occ, infl, cfg.reward))(
+            traj_xy, groups["goal"], groups["occ"], groups["infl"])
+        return reward.total(terms).mean()
+
+    return score
+
+
+def _trainable_tree(state) -> dict:
+    return {"trainable": state.trainable, "opt_state": state.opt_state, "step": state.step}
+
+
+class Trainer:
+    """Holds what persists across iterations; `run` executes the remaining iterations."""
+
+    def __init__(self, cfg: TrainConfig, run_dir, params, policy_cfg: PolicyConfig, policy_source: str | None):
+        self.cfg, self.policy_cfg = cfg, policy_cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.state = create_train_state(params, cfg.grpo)
+        self.update = make_update(policy_cfg, cfg.grpo, cfg.update)
+        self.score = make_scorer(policy_cfg, cfg)
+        self.collector = Collector(policy_cfg, cfg.collect, cfg.reward, cfg.grpo.k_prime)
+        self.buffer = GroupBuffer(self.run_dir / "buffer", cfg.grpo.capacity_episodes)
+        self.ckpt = Checkpoints(self.run_dir)
+        self.log = MetricsLog(self.run_dir)
+        self.best = WindowedBest(cfg.best_window)
+        self.best_tree = jax.device_get(_trainable_tree(self.state))
+        self.start = 0
+        (self.run_dir / "run.json").write_text(json.dumps(
+            {"train": to_dict(cfg), "policy_config": to_dict(policy_cfg), "policy_source": policy_source}, indent=1))
+
+    # -- resume ----------------------------------------------------------------------------
+    def resume(self) -> bool:
+        """Continue from the last completed iteration; False when there is none."""
+        like = _trainable_tree(self.state)
+        restored = self.ckpt.restore(like)
+        if restored is None:
+            return False
+        it, tree, meta = restored
+        self._set_state(tree)
+        best = self.ckpt.restore_best(like)
+        self.best_tree = jax.device_get(best[1] if best else tree)
+        self.best = WindowedBest.from_state(meta["best"])
+        self.start = it + 1
+        self.log.truncate(lambda r: r.get("iteration", -1) <= it)
+        return True
+
+    def _set_state(self, tree) -> None:
+        from jaxnav.update import replicate, data_mesh
+        self.state = replicate(self.state.replace(**tree), data_mesh())
+
+    # -- one iteration ---------------------------------------------------------------------
+    def _collect(self, it: int, keys) -> dict:
+        self.buffer.clear()
+        scenes = self.cfg.scenes_for(it)
+        stats = self.collector.collect(self.state.params, scenes, self.buffer, keys["collect"],
+                                       desc=f"iter {it} collect")
+        if not math.isfinite(stats["mean_reward"]):
+            raise TrainingDiverged(f"non-finite reward while collecting iteration {it}")
+        return stats | {"scenes": list(scenes)}
+
+    def _score(self, eval_groups, key) -> float:
+        s = float(self.score(self.state.params, eval_groups, key))
+        if not math.isfinite(s):
+            raise TrainingDiverged("non-finite score of the current parameters")
+        return s
+
+    def _update(self, it: int, keys) -> dict:
+        cfg = self.cfg
+        eval_groups = self.buffer.get(np.arange(min(cfg.eval_groups, len(self.buffer))))
+        batches = self.buffer.sample_minibatches(keys["update"], cfg.grpo.minibatch_groups, cfg.grpo.epochs)
+        total = self.buffer.num_minibatches(cfg.grpo.minibatch_groups) * cfg.grpo.epochs
+        history, scores, t0 = [], [], time.perf_counter()
+        with tqdm(total=total, desc=f"iter {it} update", leave=False) as bar:
+            for chunk in _chunks(batches, cfg.eval_every):
+                self.state, metrics = self.update(self.state, _stack(chunk), keys["update"])
+                metrics = jax.device_get(metrics)
+                try:
+                    check_finite(metrics)
+                except FloatingPointError as e:
+                    raise TrainingDiverged(f"iteration {it}: {e}") from e
+                history.append(metrics)
+                scores.append(self._score(eval_groups, keys["score"]))
+                if self.best.update(scores[-1]):
+                    self.best_tree = jax.device_get(_trainable_tree(self.state))
+                    self.ckpt.save_best(self.best.count, self.best_tree, {"iteration": it, "score": self.best.best})
+                bar.update(len(chunk))
+        merged = {k: np.concatenate([np.atleast_1d(h[k]) for h in history]) for k in history[0]}
+        return {k: float(np.mean(v)) for k, v in merged.items() if k != "finite"} | {
+            "scores": scores, "best_score": self.best.best, "update_time_s": time.perf_counter() - t0,
+            "ratio_first": float(np.atleast_1d(history[0]["ratio_mean"])[0])}
+
+    def iteration(self, it: int) -> dict:
+        keys = _keys(self.cfg.seed, it)
+        record = {"iteration": it} | self._collect(it, keys) | self._update(it, keys)
+        self._set_state(self.best_tree)  # the next iteration starts from the best
+        self.ckpt.save(it, self.best_tree, {"iteration": it, "best": self.best.state()})
+        self.log.write(record, it)
+        plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
+        return record
+
+    def run(self) -> list[dict]:
+        out = []
+        for it in tqdm(range(self.start, self.cfg.iterations), desc="GRPO iterations",
+                       initial=self.start, total=self.cfg.iterations):
+            out.append(self.iteration(it))
+        shutil.rmtree(self.run_dir / "buffer", ignore_errors=True)
+        return out
+
+    def close(self) -> None:
+        self.ckpt.close()
+        self.log.close()
+
+
+def _chunks(iterator, n: int):
+    chunk = []
+    for item in iterator:
+        chunk.append(item)
+        if len(chunk) == n:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def _stack(groups: list[dict]) -> dict:
+    return jax.tree.map(lambda *xs: np.stack(xs), *groups)
+
+
+def initial_policy(cfg: TrainConfig, policy: str | None) -> tuple[PolicyConfig, dict, str]:
+    """(config, params, source) from a checkpoint/run dir, or a random policy of the preset."""
+    if policy is None:
+        from jaxnav.model.navdp import init_params
+        pcfg = policy_preset(cfg.policy)
+        return pcfg, init_params(pcfg, jax.random.key(cfg.seed)), f"random:{cfg.policy}:{cfg.seed}"
+    from checkpoints_port import load_policy
+    pcfg, params = load_policy(policy)
+    return pcfg, jax.tree.map(jnp.asarray, params), str(Path(policy).resolve())
+
+
+def trainable_count(cfg: TrainConfig) -> int:
+    """Parameters the preset trains at the policy preset's size (no compute)."""
+    from jaxnav.model.navdp import param_shapes
+    shapes = param_shapes(policy_preset(cfg.policy))
+    return freeze.count_trainable(shapes, freeze.trainable_mask(shapes, cfg.grpo.freeze))
+
+
+def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = False) -> list[dict]:
+    """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run."""
+    pcfg, params, source = initial_policy(cfg, policy)
+    trainer = Trainer(cfg, run_dir, params, pcfg, source)
+    try:
+        if resume and not trainer.resume():
+            tqdm.write(f"nothing to resume in {run_dir}: starting fresh")
+        return trainer.run()
+    finally:
+        trainer.close()
+
+
+def replace_nested(cfg, **overrides):
+    """dataclasses.replace that accepts ``section__field=value`` for nested configs."""
+    top, nested = {}, {}
+    for k, v in overrides.items():
+        if "__" in k:
+            sec, f = k.split("__", 1)
+            nested.setdefault(sec, {})[f] = v
+        else:
+            top[k] = v
+    for sec, kw in nested.items():
+        top[sec] = dataclasses.replace(getattr(cfg, sec), **kw)
+    return dataclasses.replace(cfg, **top)

@@ -64,10 +64,10 @@ def paper() -> TrainConfig:
 
 
 def tiny() -> TrainConfig:
-    """A CPU-sized run: tiny policy, short episodes, two iterations."""
+    """A CPU-sized run: tiny policy, two short iterations on the same two scenes."""
     return TrainConfig(
-        policy="tiny", iterations=2, scene_pool=tuple(f"cluttered-easy:{i}" for i in range(3)), window=2,
-        collect=CollectConfig(episodes=4, num_envs=4, max_episode_time=4.0, store_every=1, max_ticks=200),
+        policy="tiny", iterations=2, scene_pool=("cluttered-easy:0", "cluttered-easy:1"), window=2,
+        collect=CollectConfig(episodes=2, num_envs=2, max_episode_time=3.0, max_ticks=200, episodes_per_scene=8),
         grpo=GRPOConfig(lr=1e-3, minibatch_groups=16, epochs=2, capacity_episodes=16),
         update=UpdateConfig(micro_groups=8), eval_every=2, eval_groups=16, best_window=2)
 

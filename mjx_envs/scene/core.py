@@ -48,3 +48,75 @@ def empty_scene(nb: int, nc: int, nt: int, bounds=(-10.0, 10.0, -10.0, 10.0)) ->
         tri=np.zeros((nt, 3, 3), f), tri_rgb=np.full((nt, 3), 0.5, f), tri_valid=np.zeros(nt, bool),
         bounds=np.asarray(bounds, f), floor_rgb=np.asarray([[0.55, 0.5, 0.45], [0.4, 0.37, 0.33]], f),
     )
+
+
+class Parts:
+    """Primitives collected in NumPy lists, assembled into a padded ``Scene`` by ``scene``."""
+
+    def __init__(self):
+        self.boxes, self.cylinders, self.triangles = [], [], []
+
+    def box(self, pos, half, yaw=0.0, rgb=(0.5, 0.5, 0.5), visible=True):
+        self.boxes.append((np.asarray(pos, float), np.asarray(half, float), float(yaw), np.asarray(rgb, float),
+                           bool(visible)))
+
+    def cylinder(self, pos, radius, half_height, rgb=(0.5, 0.5, 0.5)):
+        self.cylinders.append((np.asarray(pos, float), float(radius), float(half_height), np.asarray(rgb, float)))
+
+    def mesh(self, tri, rgb=(0.5, 0.5, 0.5)):
+        tri = np.asarray(tri, float).reshape(-1, 3, 3)
+        self.triangles.append((tri, np.broadcast_to(np.asarray(rgb, float), (len(tri), 3))))
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        return len(self.boxes), len(self.cylinders), sum(len(t) for t, _ in self.triangles)
+
+    def scene(self, bounds, sizes=None, floor_rgb=None) -> Scene:
+        """The scene padded to ``sizes`` = (boxes, cylinders, triangles) (default: exact counts)."""
+        counts = self.counts
+        sizes = counts if sizes is None else tuple(sizes)
+        if any(c > s for c, s in zip(counts, sizes)):
+            raise ValueError(f"scene has (boxes, cylinders, triangles) = {counts}, more than the padded sizes {sizes}")
+        s = empty_scene(*sizes, bounds=bounds)
+        f = np.float32
+        fill = lambda a, rows: a if not rows else np.concatenate([np.asarray(rows, a.dtype), a[len(rows):]])
+        b = self.boxes
+        s = s.replace(
+            box_pos=fill(s.box_pos, [x[0] for x in b]), box_half=fill(s.box_half, [x[1] for x in b]),
+            box_yaw=fill(s.box_yaw, [x[2] for x in b]), box_rgb=fill(s.box_rgb, [x[3] for x in b]),
+            box_valid=fill(s.box_valid, [True] * len(b)), box_visible=fill(s.box_visible, [x[4] for x in b]))
+        c = self.cylinders
+        s = s.replace(
+            cyl_pos=fill(s.cyl_pos, [x[0] for x in c]), cyl_radius=fill(s.cyl_radius, [x[1] for x in c]),
+            cyl_half_height=fill(s.cyl_half_height, [x[2] for x in c]), cyl_rgb=fill(s.cyl_rgb, [x[3] for x in c]),
+            cyl_valid=fill(s.cyl_valid, [True] * len(c)))
+        if self.triangles:
+            tri = np.concatenate([t for t, _ in self.triangles]).astype(f)
+            rgb = np.concatenate([r for _, r in self.triangles]).astype(f)
+            s = s.replace(tri=fill(s.tri, list(tri)), tri_rgb=fill(s.tri_rgb, list(rgb)),
+                          tri_valid=fill(s.tri_valid, [True] * len(tri)))
+        if floor_rgb is not None:
+            s = s.replace(floor_rgb=np.asarray(floor_rgb, f))
+        return s
+
+
+def pad_scene(scene: Scene, sizes) -> Scene:
+    """``scene`` (NumPy leaves, unbatched) with room for ``sizes`` = (boxes, cylinders, triangles)."""
+    have = scene.sizes
+    if any(h > s for h, s in zip(have, sizes)):
+        raise ValueError(f"cannot pad a scene of sizes {have} down to {sizes}")
+    blank = empty_scene(*sizes)
+    out = {}
+    for name in Scene.__dataclass_fields__:
+        a, b = np.asarray(getattr(scene, name)), np.asarray(getattr(blank, name))
+        out[name] = a if a.shape == b.shape or name in ("bounds", "floor_rgb") else np.concatenate([a, b[len(a):]])
+    return Scene(**out)
+
+
+def stack_scenes(scenes) -> Scene:
+    """Scenes of equal padded sizes stacked along a new leading axis (NumPy leaves)."""
+    scenes = list(scenes)
+    sizes = {s.sizes for s in scenes}
+    if len(sizes) != 1:
+        raise ValueError(f"scenes have different padded sizes {sorted(sizes)}: pad them to one size (pad_scene)")
+    return Scene(**{n: np.stack([np.asarray(getattr(s, n)) for s in scenes]) for n in Scene.__dataclass_fields__})

@@ -1,0 +1,80 @@
+"""Env policy-steps/s: MJX physics + MPC + NavDP RGB-D camera, batches of per-env scenes.
+
+    python -m benchmarks.env_step [--quick] [--family cluttered-easy] [--batches 16 64 256]
+
+Each batch holds different scenes of one family (seeds 0..B-1), every env at its first
+episode's start, driving a fixed forward trajectory (the policy is not timed). Reported:
+full ticks (``VmapWrapper(AutoResetWrapper(PointGoal))``), and the parts alone: physics +
+MPC (``advance``) and camera (``observe``).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_envs.scene.core import stack_scenes
+from mjx_envs.scene.episodes import stack_episodes
+from mjx_envs.scene.families import make_scene
+from mjx_envs.task import PointGoal
+from mjx_envs.wrappers import AutoResetWrapper, VmapWrapper
+
+AHEAD = jnp.stack([jnp.linspace(0.2, 4.8, 24), jnp.zeros(24), jnp.zeros(24)], -1)
+
+
+def _batch(family: str, n: int):
+    """Scenes of seeds 0..n-1, each with a pool of its first 4 episodes."""
+    scenes, pools = zip(*(make_scene(f"{family}:{seed}", n_episodes=4) for seed in range(n)))
+    return stack_scenes(scenes), stack_episodes(list(pools))
+
+
+def _rate(fn, state, ticks: int) -> float:
+    """Ticks/s of ``state = fn(state)`` after one warm-up call."""
+    state = jax.block_until_ready(fn(state))
+    start = time.perf_counter()
+    for _ in range(ticks):
+        state = fn(state)
+    jax.block_until_ready(state)
+    return ticks / (time.perf_counter() - start)
+
+
+def bench(family: str, batch: int, ticks: int) -> dict:
+    scenes, pools = _batch(family, batch)
+    env = PointGoal(jax.tree.map(lambda x: np.asarray(x[0]), scenes))
+    venv = VmapWrapper(AutoResetWrapper(env))
+    states = jax.jit(venv.reset)(jax.random.split(jax.random.PRNGKey(0), batch), scenes, pools)
+    traj = jnp.broadcast_to(AHEAD, (batch, *AHEAD.shape))
+    full = jax.jit(lambda s: venv.step(s, traj))
+    advance = jax.jit(lambda s: jax.vmap(env.advance)(s, traj))
+    observe = jax.jit(jax.vmap(env.observe))
+    t0 = time.perf_counter()
+    jax.block_until_ready(full(states))
+    compile_s = time.perf_counter() - t0
+    rates = {"full": _rate(full, states, ticks), "physics+mpc": _rate(advance, states.env, ticks),
+             "camera": _rate(observe, states.env, ticks)}
+    return {"batch": batch, "compile_s": compile_s, **rates}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--family", default="cluttered-easy")
+    ap.add_argument("--batches", type=int, nargs="+", default=[16, 64, 256])
+    ap.add_argument("--ticks", type=int, default=20)
+    ap.add_argument("--quick", action="store_true", help="batch 16 only, 5 timed ticks")
+    args = ap.parse_args(argv)
+    batches, ticks = ([16], 5) if args.quick else (args.batches, args.ticks)
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} {dev.device_kind}   family: {args.family}   jax {jax.__version__}")
+    print(f"{'batch':>6} {'ticks/s':>9} {'env steps/s':>12} {'phys+mpc ticks/s':>17} {'camera ticks/s':>15} "
+          f"{'compile s':>10}")
+    for b in batches:
+        r = bench(args.family, b, ticks)
+        print(f"{b:>6} {r['full']:>9.2f} {r['full'] * b:>12.1f} {r['physics+mpc']:>17.2f} {r['camera']:>15.2f} "
+              f"{r['compile_s']:>10.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

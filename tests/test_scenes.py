@@ -1,0 +1,325 @@
+"""Scene families, padding, episodes and grid, USD and mesh import."""
+import glob
+import pathlib
+import warnings
+
+import numpy as np
+import pytest
+import trimesh
+from pxr import Gf, Usd, UsdGeom
+
+from mjx_envs.scene import episodes as ep
+from mjx_envs.scene.core import Parts, pad_scene, stack_scenes
+from mjx_envs.scene.families import FAMILIES, generate, make_scene
+from mjx_envs.scene.grid import GridConfig, geodesic, occupancy
+from mjx_envs.scene.mesh import collision_boxes, load_mesh
+from mjx_envs.scene.usd import load_usd
+
+SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "navdp" / "episodes"
+
+
+def _xf(prim, translate=(0, 0, 0), rotate=(0, 0, 0), scale=(1, 1, 1)):
+    api = UsdGeom.XformCommonAPI(prim)
+    api.SetTranslate(Gf.Vec3d(*translate))
+    api.SetRotate(Gf.Vec3f(*rotate))
+    api.SetScale(Gf.Vec3f(*scale))
+
+
+def _stage(path, up="Y", mpu=0.01):
+    s = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(s, up)
+    UsdGeom.SetStageMetersPerUnit(s, mpu)
+    return s
+
+
+def author_usd(folder, mpu=0.01) -> str:
+    """A Y-up stage in centimetres (``mpu`` scales all lengths): a table asset referenced once, instanced
+    twice and once tilted, a payload crate, an invisible and a guide cube."""
+    k = 0.01 / mpu  # file units per centimetre
+    folder = pathlib.Path(folder)
+    a = _stage(folder / "table.usda", mpu=mpu)
+    a.SetDefaultPrim(UsdGeom.Xform.Define(a, "/Table").GetPrim())
+    top = UsdGeom.Cube.Define(a, "/Table/top")
+    top.GetSizeAttr().Set(1.0)
+    top.CreateDisplayColorAttr([(0.7, 0.5, 0.3)])
+    _xf(top, (0, 73 * k, 0), scale=(120 * k, 4 * k, 80 * k))
+    for i, (x, z) in enumerate(((55, 35), (-55, 35), (55, -35), (-55, -35))):
+        leg = UsdGeom.Cylinder.Define(a, f"/Table/leg{i}")
+        leg.GetAxisAttr().Set("Y")
+        leg.GetRadiusAttr().Set(3.0 * k)
+        leg.GetHeightAttr().Set(71.0 * k)
+        _xf(leg, (x * k, 35.5 * k, z * k))
+    deco = UsdGeom.Mesh.Define(a, "/Table/deco")
+    deco.GetPointsAttr().Set([(x * k, y * k, z * k) for x, y, z in
+                              ((-20, 75, -20), (20, 75, -20), (20, 75, 20), (-20, 75, 20), (0, 110, 0))])
+    deco.GetFaceVertexCountsAttr().Set([4, 3, 3, 3, 3])
+    deco.GetFaceVertexIndicesAttr().Set([0, 3, 2, 1, 0, 1, 4, 1, 2, 4, 2, 3, 4, 3, 0, 4])
+    ball = UsdGeom.Sphere.Define(a, "/Table/ball")
+    ball.GetRadiusAttr().Set(10.0 * k)
+    _xf(ball, (40 * k, 20 * k, 0))
+    cap = UsdGeom.Capsule.Define(a, "/Table/bar")
+    cap.GetAxisAttr().Set("X")
+    cap.GetRadiusAttr().Set(4.0 * k)
+    cap.GetHeightAttr().Set(60.0 * k)
+    _xf(cap, (0, 40 * k, 0))
+    a.Save()
+    c = _stage(folder / "crate.usda", mpu=mpu)
+    c.SetDefaultPrim(UsdGeom.Xform.Define(c, "/Crate").GetPrim())
+    UsdGeom.Cube.Define(c, "/Crate/box").GetSizeAttr().Set(50.0 * k)
+    c.Save()
+    s = _stage(folder / "scene.usda", mpu=mpu)
+    UsdGeom.Xform.Define(s, "/World")
+    for name, t, r, inst in (("A", (200, 0, 100), (0, 0, 0), False), ("B", (-200, 0, -100), (0, 30, 0), True),
+                             ("C", (0, 0, 300), (0, 0, 0), True), ("Tilted", (-300, 0, 300), (15, 0, 0), False)):
+        x = UsdGeom.Xform.Define(s, f"/World/{name}")
+        x.GetPrim().GetReferences().AddReference("./table.usda")
+        x.GetPrim().SetInstanceable(inst)
+        _xf(x, tuple(v * k for v in t), r)
+    p = UsdGeom.Xform.Define(s, "/World/P")
+    p.GetPrim().GetPayloads().AddPayload("./crate.usda")
+    _xf(p, (300 * k, 25 * k, -300 * k))
+    hidden = UsdGeom.Cube.Define(s, "/World/hidden")
+    hidden.MakeInvisible()
+    _xf(hidden, (0, 50 * k, -500 * k), scale=(50 * k,) * 3)
+    guide = UsdGeom.Cube.Define(s, "/World/guide")
+    guide.GetPurposeAttr().Set(UsdGeom.Tokens.guide)
+    _xf(guide, (500 * k, 50 * k, 0), scale=(50 * k,) * 3)
+    s.Save()
+    return str(folder / "scene.usda")
+
+
+# --- families, padding, spec ------------------------------------------------------------------
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_families_are_deterministic_and_padded(family):
+    (a, ea), (b, eb), (c, _) = generate(family, 3, 6), generate(family, 3, 6), generate(family, 4, 6)
+    for name in a.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(ea.start, eb.start)
+    assert not np.array_equal(a.box_pos, c.box_pos)
+    assert a.sizes == c.sizes == FAMILIES[family].sizes
+    stacked = stack_scenes([a, c])
+    assert stacked.box_pos.shape == (2, a.sizes[0], 3) and stacked.tri.shape[:2] == (2, a.sizes[2])
+    lo, hi = FAMILIES[family].distance
+    d = np.linalg.norm(ea.start[:, :2] - ea.goal, axis=-1)
+    assert np.all((d >= lo - 0.01) & (d <= hi + 0.01)) and np.all(ea.geodesic >= d - 1e-3)
+
+
+def test_home_has_rooms_doors_and_furniture():
+    scene, _ = generate("home", 0, 1)
+    valid = scene.box_valid
+    top = scene.box_pos[valid, 2] + scene.box_half[valid, 2]
+    assert np.sum(np.isclose(top, FAMILIES["home"].wall_height)) >= 8  # walls
+    lintel = np.isclose(scene.box_pos[valid, 2] - scene.box_half[valid, 2], FAMILIES["home"].door_height)
+    assert lintel.sum() >= 4  # doors
+    legs = np.isclose(scene.cyl_radius[scene.cyl_valid], 0.025).sum() + np.isclose(scene.box_half[valid, 0], 0.02).sum()
+    assert legs >= 8
+    seats = np.isclose(scene.box_pos[valid, 2], 0.45) & np.isclose(scene.box_half[valid, 2], 0.02)
+    assert seats.any()  # chair seats above the 0.3 m camera
+
+
+def test_make_scene_specs_and_errors(tmp_path):
+    a, ea = make_scene("cluttered-easy:2", n_episodes=3)
+    b, eb = generate("cluttered-easy", 2, 3)
+    np.testing.assert_array_equal(a.box_pos, b.box_pos)
+    np.testing.assert_array_equal(ea.goal, eb.goal)
+    padded, _ = make_scene("cluttered-easy:2", n_episodes=1, sizes=(64, 48, 8))
+    assert padded.sizes == (64, 48, 8) and padded.box_valid.sum() == a.box_valid.sum()
+    for bad, msg in (("nowhere", "FAMILY:SEED"), ("forest:1", "unknown scene family"), ("home:x", "not an integer"),
+                     (f"usd:{tmp_path}/none.usda", "does not exist"), (f"mesh:{tmp_path}/none.obj", "does not exist"),
+                     ("mesh:x.obj?scale", "key=value"), ("usd:x.usda?scale=2", "unknown usd scene option")):
+        with pytest.raises(ValueError, match=msg):
+            make_scene(bad, n_episodes=1)
+    with pytest.raises(ValueError, match="padded sizes"):
+        _overfull()
+    with pytest.raises(ValueError, match="different padded sizes"):
+        stack_scenes([a, padded])
+
+
+def _overfull():
+    p = Parts()
+    p.box((0, 0, 0.5), (0.5, 0.5, 0.5))
+    return p.scene((-1, 1, -1, 1), (0, 1, 0))
+
+
+# --- episodes and grid ------------------------------------------------------------------------
+
+def test_episode_files_round_trip(tmp_path):
+    scene, eps = generate("cluttered-hard", 1, 8)
+    path = ep.write_pairs(tmp_path / f"hard_1{ep.SUFFIX}", eps)
+    pairs = ep.read_pairs(path)
+    assert pairs.dtype == np.float64 and pairs.shape == (8, 5)
+    back = ep.from_pairs(pairs, occupancy(scene))
+    np.testing.assert_allclose(back.start, eps.start, atol=1e-6)
+    np.testing.assert_allclose(back.goal, eps.goal, atol=1e-6)
+    np.testing.assert_allclose(back.geodesic, eps.geodesic, rtol=1e-5)
+    np.save(tmp_path / "bad.npy", np.zeros((3, 4)))
+    with pytest.raises(ValueError, match=r"\(N, 5\)"):
+        ep.read_pairs(tmp_path / "bad.npy")
+    with pytest.raises(ValueError, match="cannot read"):
+        ep.read_pairs(tmp_path / "missing.npy")
+
+
+def test_reads_navdp_sample_files():
+    files = sorted(glob.glob(str(SHARED / f"*{ep.SUFFIX}")))
+    if not files:
+        pytest.skip(f"no NavDP sample files under {SHARED}")
+    for f in files:
+        pairs = ep.read_pairs(f)
+        eps = ep.from_pairs(pairs)
+        assert pairs.shape == (100, 5) and np.all(np.isnan(eps.geodesic))
+        d = np.linalg.norm(eps.start[:, :2] - eps.goal, axis=-1)
+        if "cluttered" in f:
+            assert d.min() >= 10.0 and d.max() <= 30.0
+        assert np.all(np.abs(eps.start[:, 2]) <= np.pi)
+
+
+def test_sampled_pairs_are_reachable_and_geodesic():
+    scene, eps = generate("home", 2, 10)
+    grid = occupancy(scene)
+    assert grid.is_free(eps.start[:, :2]).all() and grid.is_free(eps.goal).all()
+    dist = geodesic(grid, eps.start[:, :2])
+    ij = grid.cell(eps.goal)
+    np.testing.assert_allclose(dist[np.arange(10), ij[:, 0], ij[:, 1]], eps.geodesic, rtol=1e-5)
+    assert np.all(np.isfinite(eps.geodesic))
+
+
+def test_grid_marks_the_robots_height_band():
+    p = Parts()
+    p.box((0, 0, 0.5), (1.0, 0.1, 0.5), np.pi / 4)  # wall segment at 45 degrees
+    p.box((3, 0, 0.72), (0.5, 0.5, 0.02))  # table top above the band
+    p.box((3, 3, 0.45), (0.2, 0.2, 0.02))  # chair seat inside it
+    p.cylinder((-3, 0, 0.3), 0.05, 0.3)  # thin leg
+    grid = occupancy(p.scene((-5, 5, -5, 5)), GridConfig(radius=0.0))
+    occ = lambda x, y: grid.occupied[tuple(grid.cell([x, y]))]
+    assert occ(0.5, 0.5) and occ(-0.6, -0.6) and not occ(0.5, -0.5)
+    assert not occ(3, 0) and occ(3, 3) and occ(-3, 0) and occ(-3.04, 0.0)
+    assert occ(5.2, 0) and not occ(4.8, 4.8)  # outside the bounds is blocked
+
+
+def test_geodesic_goes_around_a_wall():
+    p = Parts()
+    p.box((0, 0, 1), (0.1, 3.0, 1))  # wall x = 0, y in [-3, 3]
+    grid = occupancy(p.scene((-5, 5, -5, 5)), GridConfig(radius=0.2))
+    d = geodesic(grid, [[-2.0, 0.0]])[0]
+    ij = grid.cell([2.0, 0.0])
+    around = 2 * np.hypot(2.0, 3.4)  # past the wall's end, inflated
+    assert around - 0.2 < d[ij[0], ij[1]] < around * 1.1  # 8-connected paths are up to 8 % longer
+
+
+def test_no_reachable_pair_is_a_clear_error():
+    p = Parts()
+    p.box((0, 0, 1), (10, 10, 1))
+    with pytest.raises(ep.NoReachableEpisode, match="no reachable start/goal"):
+        ep.sample(occupancy(p.scene((-2, 2, -2, 2))), np.random.default_rng(0), 4, 1.0, 2.0)
+    open_, _ = generate("cluttered-easy", 0, 1)
+    with pytest.raises(ep.NoReachableEpisode, match="no reachable start/goal"):
+        ep.sample(occupancy(open_), np.random.default_rng(0), 4, 60.0, 70.0, max_tries=3)
+
+
+# --- USD ---------------------------------------------------------------------------------------
+
+def test_usd_transforms_units_up_axis_references_instances(tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        scene = load_usd(author_usd(tmp_path))
+    vis = scene.box_valid & scene.box_visible
+    key = lambda p: tuple(round(float(x), 3) for x in p)
+    tops = {key(p): (h, y) for p, h, y in zip(scene.box_pos[vis], scene.box_half[vis], scene.box_yaw[vis])}
+    # stage (x, y, z) cm, Y-up -> world (x, -z, y) m; the table top is 73 cm up
+    for centre, yaw in (((2.0, -1.0, 0.73), 0.0), ((-2.0, 1.0, 0.73), np.radians(30)), ((0.0, -3.0, 0.73), 0.0)):
+        half, got = tops.pop(centre)
+        np.testing.assert_allclose(half, (0.6, 0.4, 0.02), atol=1e-6)
+        assert abs(np.sin(got - yaw)) < 1e-6
+    (crate, (half, _)), = tops.items()  # the payload; the invisible and guide cubes are gone
+    np.testing.assert_allclose(crate, (3.0, 3.0, 0.25), atol=1e-6)
+    np.testing.assert_allclose(half, 0.25, atol=1e-6)
+    cyl = scene.cyl_valid
+    assert cyl.sum() == 12  # 4 legs x (reference + 2 instances); the tilted table's are triangles
+    np.testing.assert_allclose(scene.cyl_radius[cyl], 0.03, atol=1e-6)
+    np.testing.assert_allclose(scene.cyl_half_height[cyl], 0.355, atol=1e-6)
+    np.testing.assert_allclose(scene.cyl_pos[cyl, 2], 0.355, atol=1e-6)
+    tri = scene.tri[scene.tri_valid]
+    assert tri[..., 2].max() < 1.2
+    assert np.any(np.all(np.abs(tri.reshape(-1, 3) - (2.0, -1.0, 1.10)) < 1e-5, -1))  # deco apex of A
+
+
+def test_usd_units_are_honoured(tmp_path):
+    (tmp_path / "cm").mkdir()
+    (tmp_path / "m").mkdir()
+    a, b = load_usd(author_usd(tmp_path / "cm", 0.01)), load_usd(author_usd(tmp_path / "m", 1.0))
+    for name in ("box_pos", "box_half", "cyl_pos", "cyl_radius", "tri"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-5)
+    c, _ = make_scene(f"usd:{tmp_path}/cm/scene.usda?meters_per_unit=0.02&seed=1", n_episodes=2)
+    np.testing.assert_allclose(c.cyl_radius[c.cyl_valid], 0.06, atol=1e-6)  # the override wins
+
+
+def test_usd_errors_and_warnings(tmp_path):
+    bad = tmp_path / "bad.usda"
+    bad.write_text("#usda 1.0\nthis is not usd {")
+    with pytest.raises(ValueError, match="cannot open USD stage"):
+        load_usd(bad)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_usd(tmp_path / "missing.usd")
+    s = _stage(tmp_path / "nan.usda", up="Z", mpu=1.0)
+    m = UsdGeom.Mesh.Define(s, "/bad")
+    m.GetPointsAttr().Set([(0, 0, 0), (1, 0, float("nan")), (0, 1, 0)])
+    m.GetFaceVertexCountsAttr().Set([3])
+    m.GetFaceVertexIndicesAttr().Set([0, 1, 2])
+    s.Save()
+    with pytest.raises(ValueError, match="/bad: non-finite points"):
+        load_usd(tmp_path / "nan.usda")
+    m.GetPointsAttr().Set([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
+    m.GetFaceVertexIndicesAttr().Set([0, 1, 7])
+    s.Save()
+    with pytest.raises(ValueError, match="malformed"):
+        load_usd(tmp_path / "nan.usda")
+    s = _stage(tmp_path / "cone.usda", up="Z", mpu=1.0)
+    UsdGeom.Cone.Define(s, "/cone")
+    s.Save()
+    with pytest.warns(UserWarning, match="Cone is not supported"):
+        with pytest.raises(ValueError, match="no supported visible geometry"):
+            load_usd(tmp_path / "cone.usda")
+
+
+def test_collision_boxes_cover_visible_geometry_below_robot_height(tmp_path):
+    scene = load_usd(author_usd(tmp_path))
+    band = GridConfig().band
+    tri = scene.tri[scene.tri_valid].astype(np.float64)
+    rng = np.random.default_rng(0)
+    w = rng.dirichlet(np.ones(3), (len(tri), 40))
+    pts = np.einsum("tkv,tvd->tkd", w, tri).reshape(-1, 3)
+    pts = np.concatenate([pts, tri.reshape(-1, 3)])
+    pts = pts[(pts[:, 2] > band[0]) & (pts[:, 2] < band[1])]
+    assert len(pts) > 1000
+    boxes = ~scene.box_visible & scene.box_valid
+    lo = scene.box_pos[boxes] - scene.box_half[boxes] - 1e-5
+    hi = scene.box_pos[boxes] + scene.box_half[boxes] + 1e-5
+    inside = np.all((pts[:, None] >= lo) & (pts[:, None] <= hi), -1).any(1)
+    assert inside.all(), pts[~inside][:5]
+    assert np.all(np.isclose(lo[:, 2], -1e-5)) and np.all(np.isclose(hi[:, 2], band[1] + 1e-5))
+    centre, half = collision_boxes(np.zeros((0, 3, 3)))
+    assert centre.shape == (0, 3)
+
+
+# --- meshes ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("ext", ["obj", "stl", "ply", "glb"])
+def test_mesh_formats_scale_and_up(tmp_path, ext):
+    box = trimesh.creation.box((100, 50, 200))  # cm, Y-up: 0.5 m tall, 2 m deep
+    box.apply_translation((300, 100, 0))
+    path = tmp_path / f"box.{ext}"
+    box.export(path)
+    scene = load_mesh(path, scale=0.01, up="y")
+    tri = scene.tri[scene.tri_valid]
+    assert len(tri) == 12
+    np.testing.assert_allclose(tri.reshape(-1, 3).min(0), (2.5, -1.0, 0.75), atol=1e-5)
+    np.testing.assert_allclose(tri.reshape(-1, 3).max(0), (3.5, 1.0, 1.25), atol=1e-5)
+    z_up = load_mesh(path)
+    assert np.ptp(z_up.tri[z_up.tri_valid][..., 2]) == pytest.approx(200.0, abs=1e-3)
+    (tmp_path / "junk.obj").write_bytes(b"\x00\x01garbage")
+    with pytest.raises(ValueError):
+        load_mesh(tmp_path / "junk.obj")
+    with pytest.raises(ValueError, match="up axis"):
+        load_mesh(path, up="x")
+    assert pad_scene(scene, (64, 0, 16)).sizes == (64, 0, 16)

@@ -1,0 +1,69 @@
+"""The GRPO training loop end to end on the tiny preset (2-core CPU sized)."""
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import jax
+
+from jaxnav import train
+from jaxnav.runlog import Checkpoints
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tiny")
+    return run_dir, train.train(train.tiny(), run_dir)
+
+
+def final_trainable(run_dir, cfg):
+    pcfg, params, _ = train.initial_policy(cfg, None)
+    like = train._trainable_tree(train.create_train_state(params, cfg.grpo))
+    ckpt = Checkpoints(run_dir)
+    try:
+        return ckpt.restore(like)
+    finally:
+        ckpt.close()
+
+
+def test_tiny_preset_runs_two_iterations_and_reward_rises(tiny_run):
+    run_dir, records = tiny_run
+    assert [r["iteration"] for r in records] == [0, 1]
+    assert records[1]["mean_reward"] > records[0]["mean_reward"]
+    lines = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [l["iteration"] for l in lines] == [0, 1] and all("mean_reward" in l for l in lines)
+    assert (run_dir / "metrics.png").exists() and (run_dir / "best").is_dir() and (run_dir / "tb").is_dir()
+    for r in records:  # the first minibatch's ratio: same params that sampled the chains
+        assert r["ratio_first"] == pytest.approx(1.0, abs=1e-4)
+        assert 0.0 <= r["clip_fraction"] <= 1.0 and math.isfinite(r["approx_kl"])
+
+
+def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
+    run_dir, records = tiny_run
+    cfg = train.tiny()
+    train.train(dataclasses.replace(cfg, iterations=1), tmp_path)  # stops after iteration 0, as if killed
+    resumed = train.train(cfg, tmp_path, resume=True)
+    assert [r["iteration"] for r in resumed] == [1]
+    assert resumed[0]["mean_reward"] == pytest.approx(records[1]["mean_reward"], rel=1e-5)
+    step_a, tree_a, _ = final_trainable(run_dir, cfg)
+    step_b, tree_b, _ = final_trainable(tmp_path, cfg)
+    assert step_a == step_b == 1
+    for a, b in zip(jax.tree.leaves(tree_a), jax.tree.leaves(tree_b)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(l)["iteration"] for l in lines] == [0, 1]
+
+
+def test_non_finite_reward_stops_with_a_clear_error(tmp_path):
+    cfg = train.tiny()
+    cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, w_distance=float("nan")))
+    with pytest.raises(train.TrainingDiverged, match="non-finite reward"):
+        train.train(cfg, tmp_path)
+    assert not (tmp_path / "best").exists() or not any((tmp_path / "best").iterdir())
+
+
+def test_dry_run_counts_trainable_parameters(capsys):
+    from experiments.train_grpo import main
+    assert main(["--preset", "paper", "--dry-run"]) == 0
+    assert "11,834,115" in capsys.readouterr().out

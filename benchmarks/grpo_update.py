@@ -4,15 +4,20 @@ The data are real chains: the policy samples G candidates for random conditionin
 in float32 (as collection would), so the first minibatch's ratio is ~1 in a float32 update and
 ``kl0`` / ``clip0`` show what a faster update precision costs against float32 sampling.
 Batches are placed on the device(s) before timing; times are medians of ``--reps`` calls
-(after a warm-up call) of one update over ``--minibatches`` minibatches of 64 groups.
+(after a warm-up call) of one update over ``--minibatches`` minibatches of
+``--minibatch-groups`` groups; groups/s = minibatches x groups / time.
 
 ``peak GiB`` is the process's peak so far (`memory_stats`, GPU only), so with several
 configurations it is monotone: run a single configuration for its own peak. ``XLA GiB`` is
 the compiled program's own arguments + temporaries, per configuration.
 
-    python -m benchmarks.grpo_update --preset navdp --precisions bf16 --micro-groups 16   # GPU
-    python -m benchmarks.grpo_update --preset navdp --precisions float32,tf32,bf16 --micro-groups 8,16,32
+    python -m benchmarks.grpo_update --preset navdp --precisions tf32 --micro-groups 16   # GPU, one peak
+    python -m benchmarks.grpo_update --preset navdp --precisions tf32,bf16 --micro-groups 16,32 --cache-probe
     python -m benchmarks.grpo_update --quick   # tiny preset on CPU
+
+``--cache-probe`` adds rows for a policy made of only the trainable top layers, all of them
+trained: the cost of an update that would read the frozen layers' output from a cache
+(the cache's reads excluded), to weigh against the cache's size, printed per group.
 """
 from __future__ import annotations
 
@@ -90,7 +95,7 @@ def main(argv=None):
     ap.add_argument("--minibatch-groups", type=int, default=64)
     ap.add_argument("--minibatches", type=int, default=4, help="minibatches per update call")
     ap.add_argument("--micro-groups", default="16")
-    ap.add_argument("--precisions", default="float32")
+    ap.add_argument("--precisions", default="tf32,bf16")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--cache-probe", action="store_true",
                     help="also time a policy of only the trainable top layers (all trained): what an update "
@@ -98,7 +103,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.quick:
         args.preset, args.samples, args.minibatch_groups, args.minibatches, args.reps = "tiny", 4, 8, 2, 3
-        args.micro_groups = "4,8"
+        args.micro_groups, args.precisions = "4,8", "float32"
 
     cfg = policy_preset(args.preset)
     grpo_cfg = GRPOConfig(k_prime=args.k_prime, minibatch_groups=args.minibatch_groups, freeze=args.freeze)
@@ -123,9 +128,10 @@ def main(argv=None):
             ucfg = update.UpdateConfig(micro_groups=micro, precision=precision)
             for name, vcfg, vgrpo, vparams in variants:
                 r = bench(vcfg, vgrpo, ucfg, vparams, batches, args.reps)
+                own = vcfg is cfg  # the probe did not sample the chains: its ratio means nothing
+                ratio = f"{r['kl0']:.1e} | {r['clip0']:.3f}" if own else "- | -"
                 print(f"| {name} | {precision} | {micro} | {r['ms_per_minibatch']:.1f} | {r['groups_per_s']:.0f} | "
-                      f"{r['compile_s']:.0f} | {fmt(r['xla_gib'])} | {fmt(r['peak_gib'])} | {r['kl0']:.1e} | "
-                      f"{r['clip0']:.3f} |", flush=True)
+                      f"{r['compile_s']:.0f} | {fmt(r['xla_gib'])} | {fmt(r['peak_gib'])} | {ratio} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -223,15 +223,43 @@ def _stack(groups: list[dict]) -> dict:
     return jax.tree.map(lambda *xs: np.stack(xs), *groups)
 
 
-def initial_policy(cfg: TrainConfig, policy: str | None) -> tuple[PolicyConfig, dict, str]:
-    """(config, params, source) from a checkpoint/run dir, or a random policy of the preset."""
-    if policy is None:
+def _base_policy(source: str) -> tuple[PolicyConfig, dict]:
+    """Parameters named by a policy source: ``random:PRESET:SEED``, a run dir or a checkpoint path."""
+    if (Path(source) / "run.json").exists():
+        return load_run_policy(source)
+    if source.startswith("random:"):
         from jaxnav.model.navdp import init_params
-        pcfg = policy_preset(cfg.policy)
-        return pcfg, init_params(pcfg, jax.random.key(cfg.seed)), f"random:{cfg.policy}:{cfg.seed}"
+        _, preset, seed = source.split(":")
+        pcfg = policy_preset(preset)
+        return pcfg, init_params(pcfg, jax.random.key(int(seed)))
     from checkpoints_port import load_policy
-    pcfg, params = load_policy(policy)
-    return pcfg, jax.tree.map(jnp.asarray, params), str(Path(policy).resolve())
+    pcfg, params = load_policy(source)
+    return pcfg, jax.tree.map(jnp.asarray, params)
+
+
+def load_run_policy(run_dir) -> tuple[PolicyConfig, dict]:
+    """The best parameters of a training run: its policy source merged with the best trainable state."""
+    run = json.loads((Path(run_dir) / "run.json").read_text())
+    pcfg, params = _base_policy(run["policy_source"])
+    grpo_cfg = GRPOConfig(**run["train"]["grpo"])
+    state = create_train_state(params, grpo_cfg)
+    ckpt = Checkpoints(run_dir)
+    try:
+        best = ckpt.restore_best(_trainable_tree(state))
+    finally:
+        ckpt.close()
+    if best is None:
+        raise FileNotFoundError(f"{run_dir} has no best checkpoint yet")
+    return pcfg, freeze.merge(best[1]["trainable"], state.frozen)
+
+
+def initial_policy(cfg: TrainConfig, policy: str | None) -> tuple[PolicyConfig, dict, str]:
+    """(config, params, source) from a checkpoint, converted dir or run dir, else a random policy."""
+    if policy is None:
+        source = f"random:{cfg.policy}:{cfg.seed}"
+        return (*_base_policy(source), source)
+    source = str(Path(policy).resolve())
+    return (*_base_policy(source), source)
 
 
 def trainable_count(cfg: TrainConfig) -> int:

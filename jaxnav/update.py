@@ -46,11 +46,15 @@ class UpdateConfig:
     """How the update is computed (not what it computes)."""
 
     micro_groups: int = 16  # groups per gradient-accumulation step, over all devices
-    precision: str = "float32"  # a `jaxnav.sampler.PRECISIONS` key for the chain likelihood
+    # a `jaxnav.sampler.PRECISIONS` key for the chain likelihood; tf32 (float32 on CPU) keeps
+    # the first ratio ~1 against float32 sampling, bf16 does not (see benchmarks/grpo_update.py)
+    precision: str = "tf32"
 
 
 @struct.dataclass
 class TrainState:
+    """What the update carries; replicated over the mesh, donated to each update call."""
+
     trainable: dict  # the trainable subtree of the params (`freeze.partition`)
     frozen: dict  # everything else; passed through untouched
     opt_state: optax.OptState  # of the trainable subtree only

@@ -1,0 +1,162 @@
+"""Evaluation on fixed start/goal episodes: SR, SPL, collisions, and trajectory-bundle pictures.
+
+Every (scene, episode) runs once per seed in a batch of envs without auto-reset; the seed
+changes the policy's sampling noise. The executed candidate follows NavDP's rule (highest
+critic, with the stop rule of NavDP's evaluation).
+"""
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxnav import agent, reward, sampler
+from jaxnav.collect import policy_observation, summarize
+from jaxnav.config import PolicyConfig
+from jaxnav.envs import env_scenes
+from mjx_envs import task, wrappers
+
+SEEN = tuple(f"cluttered-hard:{i}" for i in range(8))  # the training pool of `train.paper()`
+UNSEEN = tuple(f"cluttered-hard:{i}" for i in range(100, 104))
+SPLITS = {"seen": SEEN, "unseen": UNSEEN}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes_per_scene: int = 8
+    max_episode_time: float = 120.0
+    stop_threshold: float | None = -3.0  # NavDP's evaluation; None disables the stop rule
+    pictures: int = 2  # episodes drawn as trajectory bundles
+    precision: str = "float32"
+
+
+def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env):
+    """Jitted ``step(params, states, key) -> (states, samples, rewards)``."""
+    reward_cfg = reward.RewardConfig()
+
+    @jax.jit
+    def step(params, states, key):
+        obs = states.obs
+        noise = sampler.draw_noise(key, policy_cfg, obs.goal.shape[0], policy_cfg.num_samples)
+        s = sampler.sample(params, policy_cfg, policy_observation(obs, policy_cfg), noise, precision=cfg.precision)
+        rewards = reward.batch_group_reward(jnp.cumsum(s.actions / 4.0, axis=-2)[..., :2], obs.goal, obs.depth,
+                                            reward_cfg)
+        if cfg.stop_threshold is None:
+            chosen = jnp.take_along_axis(s.trajectories, s.best[:, None, None, None], axis=1)[:, 0]
+        else:
+            chosen = agent.stop_rule(s.trajectories, s.critic, s.best, cfg.stop_threshold)
+        return env.step(states, chosen), s, rewards
+
+    return step
+
+
+@functools.lru_cache(maxsize=8)
+def _setup(policy_cfg: PolicyConfig, specs: tuple[str, ...], cfg: EvalConfig):
+    """Envs (one per episode), their scenes and episodes, and the jitted reset and policy step."""
+    n = len(specs) * cfg.episodes_per_scene
+    scene_batch, pools, template = env_scenes(specs, len(specs), cfg.episodes_per_scene)
+    scenes = jax.tree.map(lambda x: np.repeat(x, cfg.episodes_per_scene, axis=0), scene_batch)
+    episodes = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), pools)
+    pg = task.PointGoal(template, task.PointGoalConfig(max_time=cfg.max_episode_time))
+    env = wrappers.VmapWrapper(pg)
+    return pg, scenes, episodes, jax.jit(env.reset), make_policy_step(policy_cfg, cfg, env)
+
+
+def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed: int, out_dir=None):
+    """One episode per (scene, episode index); returns the per-episode records."""
+    n = len(specs) * cfg.episodes_per_scene
+    pg, scenes, episodes, reset, step = _setup(policy_cfg, tuple(specs), cfg)
+    key = jax.random.key(seed)
+    states = reset(jax.random.split(key, n), scenes, episodes)
+    max_ticks = int(round(cfg.max_episode_time / pg.cfg.tick))
+    paths, shots = [np.asarray(states.pose[:, :2])], []
+    for t in tqdm(range(max_ticks), desc=f"eval seed {seed}", leave=False):
+        states, s, rewards = step(params, states, jax.random.fold_in(key, t))
+        paths.append(np.asarray(states.pose[:, :2]))
+        if t in (0, max_ticks // 4) and out_dir is not None:
+            shots.append((t, jax.device_get((states.obs, s.trajectories, rewards, states.pose))))
+        if bool(np.all(np.asarray(states.done))):
+            break
+    m = jax.device_get(task.metrics(states, pg.cfg.tick))
+    records = [{"scene": specs[i // cfg.episodes_per_scene], "episode": i % cfg.episodes_per_scene, "seed": seed,
+                **{k: float(v[i]) for k, v in m.items()}, "done": bool(states.done[i])} for i in range(n)]
+    if out_dir is not None:
+        draw_bundles(out_dir, seed, shots[:cfg.pictures], jax.device_get(scenes), np.stack(paths, 1), episodes)
+    return records
+
+
+def draw_bundles(out_dir, seed, shots, scenes, paths, episodes):
+    """Candidates over the camera image and top-down around the robot, coloured by reward."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cam = reward.RewardConfig()
+    for t, (obs, traj, rewards, pose) in shots:
+        fig, (a_img, a_top) = plt.subplots(1, 2, figsize=(10, 4.5))
+        i = 0
+        a_img.imshow(np.asarray(obs.frames[i, -1]))
+        norm = plt.Normalize(float(rewards[i].min()), float(rewards[i].max()) + 1e-6)
+        cmap = plt.get_cmap("viridis")
+        for g in range(traj.shape[1]):
+            xy = np.asarray(traj[i, g, :, :2])
+            ahead = xy[:, 0] > 0.05
+            u = cam.cx - cam.fx * xy[ahead, 1] / xy[ahead, 0]  # ground points: robot y is camera -x
+            v = cam.cy + cam.fy * cam.camera_height / xy[ahead, 0]
+            a_img.plot(u, v, color=cmap(norm(float(rewards[i, g]))), lw=1.2)
+            a_top.plot(-xy[:, 1], xy[:, 0], color=cmap(norm(float(rewards[i, g]))), lw=1.2)
+        a_img.set_xlim(0, obs.frames.shape[-2])
+        a_img.set_ylim(obs.frames.shape[-3], 0)
+        a_img.set_title(f"camera, tick {t}")
+        a_top.plot(-float(obs.goal[i, 1]), float(obs.goal[i, 0]), "r*", ms=12)
+        a_top.set_aspect("equal")
+        a_top.set_title("candidates (robot frame, x forward)")
+        fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=a_top, label="reward")
+        fig.tight_layout()
+        fig.savefig(out_dir / f"bundle_seed{seed}_tick{t}.png", dpi=90)
+        plt.close(fig)
+
+
+def aggregate(records: list[dict]) -> dict:
+    """Per-seed and mean metrics (SR, SPL, collisions per episode, collision fraction)."""
+    per_seed = {}
+    for seed in sorted({r["seed"] for r in records}):
+        rs = [r for r in records if r["seed"] == seed]
+        per_seed[seed] = summarize(rs)
+    keys = ("success_rate", "spl", "collisions_per_episode", "collision_episode_fraction")
+    mean = {k: float(np.mean([v[k] for v in per_seed.values()])) for k in keys}
+    return {"per_seed": per_seed, "mean": mean, "episodes": len(records)}
+
+
+def markdown(summary: dict, title: str) -> str:
+    lines = [f"### {title}", "", "| seed | episodes | SR | SPL | collisions / episode | episodes with a collision |",
+             "|---|---|---|---|---|---|"]
+    for seed, m in summary["per_seed"].items():
+        lines.append(f"| {seed} | {m['episodes']} | {m['success_rate']:.3f} | {m['spl']:.3f} | "
+                     f"{m['collisions_per_episode']:.2f} | {m['collision_episode_fraction']:.3f} |")
+    m = summary["mean"]
+    lines.append(f"| mean | {summary['episodes']} | {m['success_rate']:.3f} | {m['spl']:.3f} | "
+                 f"{m['collisions_per_episode']:.2f} | {m['collision_episode_fraction']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, out_dir) -> dict:
+    """Runs every seed, writes ``episodes.json``, ``summary.json`` and ``summary.md`` to ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    records = []
+    for seed in seeds:
+        records += run_episodes(params, policy_cfg, specs, cfg, seed, out_dir if cfg.pictures else None)
+    summary = aggregate(records)
+    (out_dir / "episodes.json").write_text(json.dumps(records, indent=1))
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out_dir / "summary.md").write_text(markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))
+    return summary

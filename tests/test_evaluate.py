@@ -1,0 +1,29 @@
+"""Evaluation on fixed episodes (tiny policy, very short episodes)."""
+import json
+
+import jax
+import pytest
+
+from jaxnav import evaluate
+from jaxnav.config import tiny
+from jaxnav.model.navdp import init_params
+
+
+def test_evaluate_writes_metrics_tables_and_pictures(tmp_path):
+    cfg = evaluate.EvalConfig(episodes_per_scene=2, max_episode_time=1.0, pictures=1)
+    params = init_params(tiny(), jax.random.key(0))
+    summary = evaluate.evaluate(params, tiny(), ("cluttered-easy:0",), [1, 2], cfg, tmp_path)
+    assert summary["episodes"] == 4 and set(summary["per_seed"]) == {1, 2}
+    for m in summary["per_seed"].values():
+        assert 0.0 <= m["success_rate"] <= 1.0 and 0.0 <= m["spl"] <= m["success_rate"] + 1e-9
+        assert m["collisions_per_episode"] >= 0.0
+    records = json.loads((tmp_path / "episodes.json").read_text())
+    assert len(records) == 4 and all(r["done"] for r in records)  # 1 s timeout reached
+    assert "| mean | 4 |" in (tmp_path / "summary.md").read_text()
+    assert list(tmp_path.glob("bundle_seed1_tick0.png"))
+
+
+def test_cli_rejects_an_unreadable_policy(tmp_path):
+    from experiments.evaluate import main
+    with pytest.raises(SystemExit, match="cannot load policy"):
+        main(["--policy", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path)])

@@ -116,7 +116,7 @@ def main(argv=None):
         variants.append(("top only", top, dataclasses.replace(grpo_cfg, freeze="FT-All"),
                          init_params(top, jax.random.key(0))))
         cache_mib = args.samples * args.k_prime * cfg.predict_size * cfg.token_dim * 2 / 2**20
-        print(f"A bf16 cache of the frozen layers' output: {cache_mib:.1f} MiB per group")
+        print(f"A bf16 cache of the frozen layers' output: {cache_mib:.2f} MiB per group")
     dev = jax.devices()[0]
     print(f"GRPO update, preset {args.preset}, {args.freeze} ({n_train:,} trainable), G={args.samples}, "
           f"K'={args.k_prime}, {args.minibatch_groups} groups/minibatch, {args.minibatches} minibatches/call, "

@@ -15,6 +15,7 @@ source: the frozen parameters are rebuilt from it, never duplicated per checkpoi
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import shutil
@@ -33,7 +34,7 @@ from jaxnav.collect import Collector, CollectConfig
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
 from jaxnav.grpo import GRPOConfig
 from jaxnav.runlog import Checkpoints, MetricsLog, WindowedBest, plot_metrics
-from jaxnav.update import UpdateConfig, check_finite, create_train_state, make_update
+from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
 
 PLOT_KEYS = ["mean_reward", "success_rate", "best_score", "loss", "approx_kl", "clip_fraction", "zero_spread_fraction"]
 
@@ -142,7 +143,6 @@ class Trainer:
         return True
 
     def _set_state(self, tree) -> None:
-        from jaxnav.update import replicate, data_mesh
         self.state = replicate(self.state.replace(**tree), data_mesh())
 
     # -- one iteration ---------------------------------------------------------------------
@@ -164,8 +164,9 @@ class Trainer:
     def _update(self, it: int, keys) -> dict:
         cfg = self.cfg
         eval_groups = self.buffer.get(np.arange(min(cfg.eval_groups, len(self.buffer))))
-        batches = self.buffer.sample_minibatches(keys["update"], cfg.grpo.minibatch_groups, cfg.grpo.epochs)
-        total = self.buffer.num_minibatches(cfg.grpo.minibatch_groups) * cfg.grpo.epochs
+        total = _round_up(self.buffer.num_minibatches(cfg.grpo.minibatch_groups) * cfg.grpo.epochs, cfg.eval_every)
+        batches = itertools.islice(self.buffer.sample_minibatches(
+            keys["update"], cfg.grpo.minibatch_groups, cfg.grpo.epochs + 1), total)
         history, scores, t0 = [], [], time.perf_counter()
         with tqdm(total=total, desc=f"iter {it} update", leave=False) as bar:
             for chunk in _chunks(batches, cfg.eval_every):
@@ -206,6 +207,12 @@ class Trainer:
     def close(self) -> None:
         self.ckpt.close()
         self.log.close()
+
+
+def _round_up(n: int, k: int) -> int:
+    """Minibatches per iteration: E epochs' worth, rounded up to whole chunks of U so every
+    update call has the same shape (one compilation); the extra ones come from a next epoch."""
+    return -(-n // k) * k
 
 
 def _chunks(iterator, n: int):

@@ -147,6 +147,12 @@ class Checkpoints:
         """(step, tree, meta) of the latest (or given) checkpoint, or None when there is none."""
         return self._restore(self.latest, like, step)
 
+    def drop_best_after(self, step: int) -> None:
+        """Delete best checkpoints newer than ``step`` (left by an interrupted iteration)."""
+        for s in self.best.all_steps():
+            if s > step:
+                self.best.delete(s)
+
     def restore_best(self, like):
         return self._restore(self.best, like)
 

@@ -135,9 +135,9 @@ class Trainer:
             return False
         it, tree, meta = restored
         self._set_state(tree)
-        best = self.ckpt.restore_best(like)
-        self.best_tree = jax.device_get(best[1] if best else tree)
+        self.best_tree = jax.device_get(tree)  # each iteration ends on (and saves) the best so far
         self.best = WindowedBest.from_state(meta["best"])
+        self.ckpt.drop_best_after(self.best.count)  # saved by an iteration that did not finish
         self.start = it + 1
         self.log.truncate(lambda r: r.get("iteration", -1) <= it)
         return True

@@ -1,7 +1,6 @@
 """Tests of checkpoints_port: torch-free reading/writing, the key table, inference, conversion, CLI."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -128,8 +127,6 @@ def test_flax_shapes_shape_level_match_mapping():
 
 @pytest.mark.parametrize("cfg", [tiny(), navdp()], ids=["tiny", "navdp"])
 def test_flax_model_param_shapes_agree(cfg):
-    if importlib.util.find_spec("jaxnav.model.navdp") is None:
-        pytest.skip("jaxnav.model.navdp is not written yet")
     from jaxnav.model.navdp import param_shapes
 
     got = {k: tuple(v.shape) for k, v in flatten(param_shapes(cfg)).items()}
@@ -361,7 +358,7 @@ def test_save_converted_keeps_bfloat16(tmp_path, tiny_sd):
 
 
 def test_nav_dp_loader_accepts_export(tmp_path, tiny_ckpt):
-    tn = pytest.importorskip("torch_navdp")
+    import torch_navdp as tn
     convert(tiny_ckpt, tmp_path / "conv", **TINY_KW)
     export(tmp_path / "conv", tmp_path / "back.ckpt")
     model = tn.NavDPTorch(tiny())
@@ -431,10 +428,7 @@ def test_cli_sample_rejects_bad_inputs(tmp_path, tiny_ckpt, change, msg):
 
 
 def test_cli_sample_matches_torch_reference(tmp_path):
-    sampler = pytest.importorskip("jaxnav.sampler")
-    if not hasattr(sampler, "replay_pointgoal"):
-        pytest.skip("jaxnav.sampler.replay_pointgoal is not written yet")
-    tn = pytest.importorskip("torch_navdp")
+    import torch_navdp as tn
     ref = tn.random_init_(tn.NavDPTorch(tiny()), seed=0).eval()
     torch.save(ref.state_dict(), tmp_path / "ref.ckpt")
     convert(tmp_path / "ref.ckpt", tmp_path / "conv", **TINY_KW)

@@ -15,7 +15,7 @@ from mjx_envs.scene.grid import GridConfig, geodesic, occupancy
 from mjx_envs.scene.mesh import collision_boxes, load_mesh
 from mjx_envs.scene.usd import load_usd
 
-SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "navdp" / "episodes"
+EPISODES = pathlib.Path(__file__).resolve().parent / "data" / "navdp_episodes"  # copies of ../shared/navdp/episodes
 
 
 def _xf(prim, translate=(0, 0, 0), rotate=(0, 0, 0), scale=(1, 1, 1)):
@@ -161,9 +161,8 @@ def test_episode_files_round_trip(tmp_path):
 
 
 def test_reads_navdp_sample_files():
-    files = sorted(glob.glob(str(SHARED / f"*{ep.SUFFIX}")))
-    if not files:
-        pytest.skip(f"no NavDP sample files under {SHARED}")
+    files = sorted(glob.glob(str(EPISODES / f"*{ep.SUFFIX}")))
+    assert len(files) == 3
     for f in files:
         pairs = ep.read_pairs(f)
         eps = ep.from_pairs(pairs)

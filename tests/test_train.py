@@ -43,6 +43,10 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
     run_dir, records = tiny_run
     cfg = train.tiny()
     train.train(dataclasses.replace(cfg, iterations=1), tmp_path)  # stops after iteration 0, as if killed
+    step, tree, _ = final_trainable(tmp_path, cfg)
+    ckpt = Checkpoints(tmp_path)  # a best saved by the killed iteration 1 before it finished
+    ckpt.save_best(10_000, jax.tree.map(lambda x: x * 0, tree), {"iteration": 1, "score": 1e9})
+    ckpt.close()
     resumed = train.train(cfg, tmp_path, resume=True)
     assert [r["iteration"] for r in resumed] == [1]
     assert resumed[0]["mean_reward"] == pytest.approx(records[1]["mean_reward"], rel=1e-5)
@@ -53,6 +57,7 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
     lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(l)["iteration"] for l in lines] == [0, 1]
+    assert not (tmp_path / "best" / "10000").exists()
 
 
 def test_non_finite_reward_stops_with_a_clear_error(tmp_path):

@@ -1,0 +1,70 @@
+"""Imitation pretraining of a NavDP policy on geodesic-expert data.
+
+    python -m experiments.pretrain collect --scenes cluttered-easy:0,cluttered-easy:1 --envs 8 --ticks 400 --out data/expert
+    python -m experiments.pretrain train --data data/expert --out runs/pretrain --policy tiny --preset small [--resume]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from jaxnav import pretrain
+from jaxnav.config import POLICY_PRESETS, policy_preset
+
+
+def parse(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description="NavDP imitation pretraining")
+    sub = ap.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("collect", help="drive batched envs with the expert and write .npz shards")
+    c.add_argument("--scenes", required=True, help="comma-separated scene specs")
+    c.add_argument("--envs", type=int, default=8)
+    c.add_argument("--ticks", type=int, default=200)
+    c.add_argument("--out", required=True, help="data directory")
+    c.add_argument("--policy", choices=sorted(POLICY_PRESETS), default="tiny",
+                   help="policy preset whose image size and memory the data is stored at")
+    c.add_argument("--episodes-per-scene", type=int, default=4)
+    c.add_argument("--max-time", type=float, default=120.0)
+    c.add_argument("--shard-ticks", type=int, default=50)
+    c.add_argument("--seed", type=int, default=0)
+    t = sub.add_parser("train", help="train (or resume) on a data directory")
+    t.add_argument("--data", required=True)
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--policy", choices=sorted(POLICY_PRESETS), default="tiny")
+    t.add_argument("--preset", choices=sorted(pretrain.PRETRAIN_PRESETS), default="tiny")
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--steps", type=int)
+    t.add_argument("--batch", type=int)
+    t.add_argument("--lr", type=float)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--precision", choices=["float32", "tf32", "bf16"])
+    t.add_argument("--freeze-encoders", action="store_true")
+    return ap.parse_args(argv)
+
+
+def collect(args) -> dict:
+    cfg = policy_preset(args.policy)
+    return pretrain.collect_expert(args.scenes.split(","), args.envs, args.ticks, args.out,
+                                   image_size=cfg.image_size, memory=cfg.memory_size,
+                                   episodes_per_scene=args.episodes_per_scene, max_time=args.max_time,
+                                   shard_ticks=args.shard_ticks, seed=args.seed)
+
+
+def train(args) -> dict:
+    overrides = {k: v for k, v in {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
+                                   "precision": args.precision}.items() if v is not None}
+    if args.freeze_encoders:
+        overrides["train_encoders"] = False
+    pcfg = pretrain.PRETRAIN_PRESETS[args.preset]().replace(**overrides)
+    state = pretrain.pretrain(policy_preset(args.policy), pcfg, args.data, args.out, resume=args.resume)
+    return {"step": int(state.step), "run_dir": args.out}
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    print(json.dumps(collect(args) if args.command == "collect" else train(args)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

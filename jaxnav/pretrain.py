@@ -1,0 +1,364 @@
+"""NavDP-style imitation pretraining: expert data on disk, epsilon + privileged-critic losses.
+
+Data (``collect_expert``): batched PointGoal envs driven by the geodesic expert; every
+tick stores each running env's observation and the expert's 24-waypoint trajectory (the
+label) in ``shard_XXXXX.npz`` (written atomically), and ``grids.npz`` holds every scene's
+occupancy grid and clearance field for the critic's labels.
+
+Shard fields (N samples): ``frames`` [N, M, S, S, 3] uint8 (oldest first), ``depth``
+[N, S, S, 1] metres, ``goal`` [N, 3] (x, y, 1) robot frame, ``trajectory`` [N, 24, 3]
+(cumulative robot-frame waypoints), ``pose`` [N, 3] world (x, y, yaw), ``target`` [N, 2]
+world goal, ``scene`` [N] index into ``grids.npz``'s ``specs``.
+
+Losses (B samples, T = 24 waypoints, A = 3):
+  epsilon: t ~ U{0..K-1}, x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps, MSE(eps_theta, eps),
+    x0 = ``trajectory_to_actions`` of the expert trajectory, the decoder conditioned on
+    [time, goal x3, memory] as in ``jaxnav.sampler``.
+  critic: MSE of NavDP's critic on the expert actions and on perturbed ones
+    (clip(x0 + scale * N(0, 1), -1, 1)) against ``critic_label`` from the true grid.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import scipy.ndimage as ndi
+from flax import struct
+from tqdm.auto import tqdm
+
+from jaxnav import diffusion, sampler
+from jaxnav.collect import policy_observation
+from jaxnav.config import PolicyConfig, to_dict
+from jaxnav.envs import env_scenes, load_scene
+from jaxnav.model.navdp import NavDP, init_params
+from jaxnav.runlog import Checkpoints, MetricsLog, plot_metrics
+from mjx_envs import expert, task, wrappers
+from mjx_envs.scene.grid import occupancy
+
+ROBOT_RADIUS = 0.3  # m
+PLOT_KEYS = ["loss", "eps_loss", "critic_loss", "grad_norm"]
+
+
+# -- data --------------------------------------------------------------------------------
+def _atomic_savez(path: Path, **arrays) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def scene_grids(specs) -> dict:
+    """Occupancy [S, NX, NY] (padded occupied), clearance [S, NX, NY] m, origin [S, 2], resolution."""
+    grids = expert.stack_grids([occupancy(load_scene(s, 1)[0]) for s in specs])
+    res = float(grids.resolution)
+    clearance = np.stack([ndi.distance_transform_edt(~o) * res for o in grids.occupied]).astype(np.float32)
+    return {"specs": np.asarray(specs), "occupied": grids.occupied, "clearance": clearance,
+            "origin": grids.origin.astype(np.float32), "resolution": np.float32(res)}
+
+
+def _episode(pools, index):
+    """Episode ``index[i]`` (mod pool size) of every env's pool."""
+    n, e = pools.geodesic.shape
+    return jax.tree.map(lambda x: x[np.arange(n), np.asarray(index) % e], pools)
+
+
+def _make_tick(venv, image_size: int):
+    @jax.jit
+    def tick(states, plans):
+        obs = states.obs
+        frames, depth = obs.frames, obs.depth
+        if frames.shape[-2] != image_size:
+            n, m = frames.shape[:2]
+            frames = jnp.round(jax.image.resize(obs.rgb, (n, m, image_size, image_size, 3), "linear") * 255)
+            frames = jnp.clip(frames, 0, 255).astype(jnp.uint8)
+            depth = jax.image.resize(depth, (n, image_size, image_size, 1), "linear")
+        traj = jax.vmap(expert.act)(plans, states.pose)
+        record = {"frames": frames, "depth": depth, "goal": obs.goal, "trajectory": traj, "pose": states.pose,
+                  "target": states.episode.goal, "valid": ~states.done}
+        return venv.step(states, traj), record
+
+    return tick
+
+
+def _write_shard(out_dir: Path, index: int, records: list[dict], scene_of_env) -> int:
+    valid = np.concatenate([r["valid"] for r in records])
+    data = {k: np.concatenate([r[k] for r in records])[valid] for k in records[0] if k != "valid"}
+    data["scene"] = np.tile(scene_of_env, len(records))[valid].astype(np.int32)
+    _atomic_savez(out_dir / f"shard_{index:05d}.npz", **data)
+    return int(valid.sum())
+
+
+def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int = 224, memory: int = 8,
+                   episodes_per_scene: int = 4, max_time: float = 120.0, shard_ticks: int = 50,
+                   seed: int = 0) -> dict:
+    """Drive ``n_envs`` envs (env i in ``specs[i % len(specs)]``) for ``ticks`` ticks with the expert.
+
+    An env whose episode ends restarts at the next episode of its pool (with a new plan).
+    Returns {"samples", "shards", "restarts"}.
+    """
+    specs = tuple(specs)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _atomic_savez(out_dir / "grids.npz", **scene_grids(specs))
+    scenes, pools, template = env_scenes(specs, n_envs, episodes_per_scene)
+    scene_of_env = np.arange(n_envs) % len(specs)
+    env_grids = expert.stack_grids([occupancy(load_scene(specs[j], 1)[0]) for j in scene_of_env])
+    venv = wrappers.VmapWrapper(task.PointGoal(template, task.PointGoalConfig(max_time=max_time, memory=memory)))
+    reset = jax.jit(venv.reset)
+    tick = _make_tick(venv, image_size)
+    counter = np.zeros(n_envs, np.int64)
+    key = jax.random.key(seed)
+
+    def start(states, done):
+        eps = _episode(pools, counter)
+        fresh = reset(jax.random.split(jax.random.fold_in(key, int(counter.sum())), n_envs), scenes, eps)
+        fresh_plans = expert.plan_grid(env_grids, eps.goal)
+        if states is None:
+            return fresh, fresh_plans
+        pick = lambda f, o: jnp.where(jnp.reshape(done, done.shape + (1,) * (f.ndim - 1)), f, o)
+        return jax.tree.map(pick, fresh, states), jax.tree.map(pick, fresh_plans, plans)
+
+    states, plans = start(None, None)
+    records, samples, shards, restarts = [], 0, 0, 0
+    for t in tqdm(range(ticks), desc="collect expert"):
+        states, rec = tick(states, plans)
+        records.append(jax.device_get(rec))
+        if len(records) == shard_ticks or t == ticks - 1:
+            samples += _write_shard(out_dir, shards, records, scene_of_env)
+            shards, records = shards + 1, []
+        done = np.asarray(states.done)
+        if done.any() and t < ticks - 1:
+            counter += done
+            restarts += int(done.sum())
+            states, plans = start(states, jnp.asarray(done))
+    info = {"samples": samples, "shards": shards, "restarts": restarts, "specs": list(specs), "n_envs": n_envs,
+            "ticks": ticks, "image_size": image_size, "memory": memory, "seed": seed}
+    (out_dir / "collect.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def load_dataset(data_dir) -> tuple[dict, dict]:
+    """All shards concatenated (host NumPy) and the grids."""
+    data_dir = Path(data_dir)
+    paths = sorted(data_dir.glob("shard_*.npz"))
+    if not paths:
+        raise FileNotFoundError(f"no shard_*.npz in {data_dir}")
+    shards = [dict(np.load(p)) for p in paths]
+    data = {k: np.concatenate([s[k] for s in shards]) for k in shards[0]}
+    return data, dict(np.load(data_dir / "grids.npz"))
+
+
+# -- losses ------------------------------------------------------------------------------
+def trajectory_to_actions(traj):
+    """Cumulative waypoints [..., T, A] -> NavDP actions 4 * diff (from 0), clipped to [-1, 1]."""
+    prev = jnp.concatenate([jnp.zeros_like(traj[..., :1, :]), traj[..., :-1, :]], axis=-2)
+    return jnp.clip(4.0 * (traj - prev), -1.0, 1.0)
+
+
+def actions_to_trajectory(actions):
+    """NavDP's cumsum(actions / 4) over the waypoint axis [..., T, A]."""
+    return jnp.cumsum(actions / 4.0, axis=-2)
+
+
+def noised(x0, t, noise, alphas_cumprod):
+    """x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise; x0, noise [B, T, A], t [B] int."""
+    abar = alphas_cumprod[t][:, None, None]
+    return jnp.sqrt(abar) * x0 + jnp.sqrt(1.0 - abar) * noise
+
+
+def epsilon_loss(eps_fn, x0, t, noise, alphas_cumprod):
+    """MSE(eps_fn(x_t, t), noise) over all of [B, T, A]; ``eps_fn(x_t [B, T, A], t [B]) -> [B, T, A]``."""
+    pred = eps_fn(noised(x0, t, noise, alphas_cumprod), t)
+    return jnp.mean(jnp.square(pred.astype(jnp.float32) - noise))
+
+
+def to_world(traj, pose):
+    """Robot-frame waypoints [..., T, >=2] at poses [..., 3] -> world (x, y) [..., T, 2]."""
+    c, s = jnp.cos(pose[..., 2])[..., None], jnp.sin(pose[..., 2])[..., None]
+    x, y = traj[..., 0], traj[..., 1]
+    return jnp.stack([c * x - s * y, s * x + c * y], -1) + pose[..., None, :2]
+
+
+def critic_label(xy, occupied, clearance, origin, resolution, radius: float = ROBOT_RADIUS,
+                 clearance_weight: float = 1.0, collision_penalty: float = 1.0):
+    """Privileged critic target of world waypoints xy [T, 2] on one grid ([NX, NY]) -> scalar.
+
+    label = -(clearance_weight * max(0, radius - c_min) / radius + collision_penalty * hit),
+    c_min = the smallest clearance (distance to the nearest occupied cell, m) at the waypoints'
+    cells, hit = 1 when any waypoint's cell is occupied. In [-(w_c + w_p), 0]; 0 when clear.
+    """
+    ij = jnp.clip(jnp.floor((xy - origin) / resolution).astype(jnp.int32), 0, jnp.asarray(occupied.shape) - 1)
+    c_min = clearance[ij[:, 0], ij[:, 1]].min()
+    hit = occupied[ij[:, 0], ij[:, 1]].any()
+    return -(clearance_weight * jnp.maximum(radius - c_min, 0.0) / radius + collision_penalty * hit)
+
+
+# -- training ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PretrainConfig:
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup: int = 500
+    grad_clip: float = 1.0
+    batch: int = 64
+    steps: int = 20_000
+    critic_weight: float = 0.5
+    perturb_scale: float = 0.5  # std of the noise added to the expert actions for the critic
+    clearance_weight: float = 1.0
+    collision_penalty: float = 1.0
+    train_encoders: bool = True  # False: rgbd/goal encoders stay at their initial values
+    precision: str = "float32"  # sampler.PRECISIONS
+    seed: int = 0
+    ckpt_every: int = 500
+    log_every: int = 50
+
+    def replace(self, **kw) -> "PretrainConfig":
+        return dataclasses.replace(self, **kw)
+
+
+def tiny() -> PretrainConfig:
+    return PretrainConfig(lr=1e-3, warmup=0, batch=4, steps=4, ckpt_every=2, log_every=1)
+
+
+def small() -> PretrainConfig:
+    return PretrainConfig(lr=3e-4, warmup=300, batch=64, steps=6000, ckpt_every=500, log_every=50)
+
+
+PRETRAIN_PRESETS = {"tiny": tiny, "small": small}
+ENCODERS = ("rgbd_encoder", "point_encoder", "pixel_encoder", "image_encoder")
+
+
+@struct.dataclass
+class PretrainState:
+    step: jax.Array
+    params: dict
+    opt_state: optax.OptState
+
+
+def make_optimizer(pcfg: PretrainConfig) -> optax.GradientTransformation:
+    lr = optax.linear_schedule(0.0, pcfg.lr, pcfg.warmup) if pcfg.warmup else pcfg.lr
+    opt = optax.chain(optax.clip_by_global_norm(pcfg.grad_clip), optax.adamw(lr, weight_decay=pcfg.weight_decay))
+    if pcfg.train_encoders:
+        return opt
+    label = lambda params: {k: "frozen" if k in ENCODERS else "train" for k in params}
+    return optax.multi_transform({"train": opt, "frozen": optax.set_to_zero()}, label)
+
+
+def create_state(params, pcfg: PretrainConfig) -> PretrainState:
+    return PretrainState(step=jnp.int32(0), params=params, opt_state=make_optimizer(pcfg).init(params))
+
+
+def _observation(batch, cfg: PolicyConfig) -> sampler.Observation:
+    obs = task.Observation(frames=batch["frames"], depth=batch["depth"], goal=batch["goal"])
+    return policy_observation(obs, cfg)
+
+
+def device_grids(grids: dict) -> dict:
+    """The arrays of ``scene_grids`` the critic labels need, on the device."""
+    return {k: jnp.asarray(grids[k]) for k in ("occupied", "clearance", "origin", "resolution")}
+
+
+def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
+    """``loss(params, batch, key, grids) -> (loss, metrics)``; ``grids`` from ``device_grids``."""
+    dtype = sampler.PRECISIONS[pcfg.precision][0]
+    model, sched = NavDP(cfg, dtype=dtype), diffusion.make_schedule(cfg.diffusion_steps)
+
+    def labels(traj, pose, scene, g):  # [B, C, T, A], [B, 3], [B] -> [B, C]
+        def one(tr, p, s):
+            return critic_label(to_world(tr, p), g["occupied"][s], g["clearance"][s], g["origin"][s],
+                                g["resolution"], ROBOT_RADIUS, pcfg.clearance_weight, pcfg.collision_penalty)
+        return jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, pose, scene)
+
+    def loss(params, batch, key, grids):
+        k_t, k_eps, k_pert = jax.random.split(key, 3)
+        apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
+        memory, goal = sampler.encode(params, cfg, _observation(batch, cfg), "pointgoal", pcfg.precision)
+        static = apply(NavDP.static_cond_kv, goal, memory)
+        x0 = trajectory_to_actions(batch["trajectory"])
+        b = x0.shape[0]
+
+        def eps_fn(x_t, t):
+            def one(x, skv, tt):
+                return apply(NavDP.predict_noise, x[None], [(k[None], v[None]) for k, v in skv],
+                             apply(NavDP.time_kv, tt))[0]
+            return jax.vmap(one)(x_t, static, t)
+
+        t = jax.random.randint(k_t, (b,), 0, cfg.diffusion_steps)
+        eps_l = epsilon_loss(eps_fn, x0, t, jax.random.normal(k_eps, x0.shape), sched.alphas_cumprod)
+        pert = jnp.clip(x0 + pcfg.perturb_scale * jax.random.normal(k_pert, x0.shape), -1.0, 1.0)
+        cand = jnp.stack([x0, pert], axis=1)  # [B, 2, T, A]: expert, perturbed
+        target = labels(actions_to_trajectory(cand), batch["pose"], batch["scene"], grids)
+        value = sampler.score(params, cfg, cand, static, pcfg.precision)
+        critic_l = jnp.mean(jnp.square(value - target))
+        total = eps_l + pcfg.critic_weight * critic_l
+        return total, {"loss": total, "eps_loss": eps_l, "critic_loss": critic_l,
+                       "label_expert": target[:, 0].mean(), "label_perturbed": target[:, 1].mean(),
+                       "critic_expert": value[:, 0].mean(), "critic_perturbed": value[:, 1].mean()}
+
+    return loss
+
+
+def make_train_step(cfg: PolicyConfig, pcfg: PretrainConfig, grids: dict):
+    """Jitted ``step(state, batch, key) -> (state, metrics)`` (metrics before the update).
+
+    ``grids`` (``scene_grids``) is a traced argument, not a constant baked into the program.
+    """
+    loss_fn, opt, dgrids = make_loss(cfg, pcfg), make_optimizer(pcfg), device_grids(grids)
+
+    @jax.jit
+    def jitted(state: PretrainState, batch: dict, key, g):
+        with jax.default_matmul_precision(sampler.PRECISIONS[pcfg.precision][1]):
+            grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, key, g)
+        updates, opt_state = opt.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = metrics | {"grad_norm": optax.tree.norm(grads)}
+        return PretrainState(state.step + 1, params, opt_state), metrics
+
+    return lambda state, batch, key: jitted(state, batch, key, dgrids)
+
+
+def batch_at(data: dict, step: int, batch: int, seed: int) -> dict:
+    """The batch of ``step``: indices drawn from (seed, step) alone, so a resumed run sees the same data."""
+    idx = np.random.default_rng([seed, step]).integers(0, len(data["scene"]), batch)
+    return {k: data[k][idx] for k in ("frames", "depth", "goal", "trajectory", "pose", "scene")}
+
+
+def _tree(state: PretrainState) -> dict:
+    return {"step": state.step, "params": state.params, "opt_state": state.opt_state}
+
+
+def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume: bool = False,
+             params=None) -> PretrainState:
+    """Train for ``pcfg.steps`` steps (from random init or ``params``); checkpoints, metrics.jsonl, loss.png."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    data, grids = load_dataset(data_dir)
+    key = jax.random.key(pcfg.seed)
+    state = create_state(init_params(cfg, key) if params is None else params, pcfg)
+    ckpt, log = Checkpoints(run_dir), MetricsLog(run_dir)
+    if resume and (restored := ckpt.restore(_tree(state))) is not None:
+        tree = jax.device_get(restored[1])  # host arrays: the step program is the same as a fresh run's
+        state = PretrainState(jnp.int32(tree["step"]), tree["params"], tree["opt_state"])
+    start = int(state.step)
+    log.truncate(lambda r: r.get("step", 0) <= start)
+    (run_dir / "run.json").write_text(json.dumps(
+        {"pretrain": to_dict(pcfg), "policy_config": to_dict(cfg), "data_dir": str(data_dir),
+         "samples": int(len(data["scene"]))}, indent=1))
+    step = make_train_step(cfg, pcfg, grids)
+    for i in tqdm(range(start, pcfg.steps), desc="pretrain", initial=start, total=pcfg.steps):
+        state, metrics = step(state, batch_at(data, i, pcfg.batch, pcfg.seed), jax.random.fold_in(key, i))
+        if (i + 1) % pcfg.log_every == 0 or i + 1 == pcfg.steps:
+            log.write({"step": i + 1} | {k: float(v) for k, v in jax.device_get(metrics).items()}, i + 1)
+        if (i + 1) % pcfg.ckpt_every == 0 or i + 1 == pcfg.steps:
+            ckpt.save(i + 1, _tree(state), {"step": i + 1, "policy_config": to_dict(cfg)})
+            plot_metrics(log.read(), PLOT_KEYS, run_dir / "loss.png", x="step")
+    ckpt.close()
+    log.close()
+    return state

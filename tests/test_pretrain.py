@@ -1,0 +1,95 @@
+"""Imitation pretraining: expert collection on disk, action/trajectory inverse, losses, train step, resume."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.ndimage as ndi
+
+from jaxnav import config, diffusion, pretrain
+from jaxnav.envs import load_scene
+from mjx_envs import expert
+from mjx_envs.scene.grid import occupancy
+
+SPEC = "cluttered-easy:0"
+CFG = config.tiny()
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("expert")
+    info = pretrain.collect_expert([SPEC], n_envs=2, ticks=3, out_dir=out, image_size=CFG.image_size,
+                                   memory=CFG.memory_size, episodes_per_scene=2, shard_ticks=2, max_time=0.2)
+    assert info["shards"] == 2 and info["restarts"] == 2  # both envs time out after 2 ticks and restart
+    return out
+
+
+def test_collection_shapes_and_labels(data_dir):
+    data, grids = pretrain.load_dataset(data_dir)
+    n, s, m = len(data["scene"]), CFG.image_size, CFG.memory_size
+    assert n == 6
+    assert data["frames"].shape == (n, m, s, s, 3) and data["frames"].dtype == np.uint8
+    assert data["depth"].shape == (n, s, s, 1) and data["goal"].shape == (n, 3)
+    assert data["trajectory"].shape == (n, 24, 3) and data["frames"][:, -1].max() > 0
+    assert list(grids["specs"]) == [SPEC] and grids["occupied"].shape == grids["clearance"].shape
+    grid = expert.stack_grids([occupancy(load_scene(SPEC, 1)[0])] * n)
+    plan = expert.plan_grid(grid, jnp.asarray(data["target"]))
+    labels = jax.vmap(expert.act)(plan, jnp.asarray(data["pose"]))
+    np.testing.assert_allclose(data["trajectory"], labels, atol=1e-5)
+    assert not np.allclose(data["target"][0], data["target"][-1])  # the last tick is in the next episode
+
+
+def test_actions_trajectory_round_trip():
+    actions = jax.random.uniform(jax.random.key(0), (5, 24, 3), minval=-1.0, maxval=1.0)
+    traj = pretrain.actions_to_trajectory(actions)
+    np.testing.assert_allclose(pretrain.trajectory_to_actions(traj), actions, atol=1e-5)
+    assert float(pretrain.trajectory_to_actions(traj * 10).max()) <= 1.0
+
+
+def test_epsilon_loss_hand_checked():
+    k1, k2 = jax.random.split(jax.random.key(1))
+    x0, eps = jax.random.normal(k1, (4, 24, 3)), jax.random.normal(k2, (4, 24, 3))
+    abar = diffusion.make_schedule(10).alphas_cumprod
+    t = jnp.array([0, 3, 7, 9])
+    zero = pretrain.epsilon_loss(lambda x, tt: jnp.zeros_like(x), x0, t, eps, abar)
+    np.testing.assert_allclose(zero, jnp.mean(eps**2), rtol=1e-6)
+    oracle = lambda x, tt: (x - jnp.sqrt(abar[tt])[:, None, None] * x0) / jnp.sqrt(1 - abar[tt])[:, None, None]
+    assert float(pretrain.epsilon_loss(oracle, x0, t, eps, abar)) < 1e-8
+
+
+def test_critic_label():
+    occ = np.zeros((20, 20), bool)
+    occ[10:, :] = True
+    clear = np.asarray(ndi.distance_transform_edt(~occ) * 0.1, np.float32)
+    label = lambda x: float(pretrain.critic_label(jnp.array([[x, 0.5]] * 24), occ, clear, jnp.zeros(2), 0.1))
+    assert label(0.15) == 0.0  # 0.9 m of clearance
+    assert -1.0 < label(0.85) < 0.0  # 0.2 m: clearance penalty only
+    assert label(1.05) == pytest.approx(-2.0)  # in an occupied cell: full clearance penalty + collision
+
+
+@pytest.fixture(scope="module")
+def params():
+    return pretrain.init_params(CFG, jax.random.key(0))
+
+
+def test_train_steps_lower_loss(data_dir, params):
+    data, grids = pretrain.load_dataset(data_dir)
+    pcfg = pretrain.tiny()
+    state = pretrain.create_state(params, pcfg)
+    step = pretrain.make_train_step(CFG, pcfg, grids)
+    batch, key = pretrain.batch_at(data, 0, pcfg.batch, 0), jax.random.key(3)
+    losses = []
+    for _ in range(5):
+        state, metrics = step(state, batch, key)
+        losses.append(float(metrics["loss"]))
+    assert int(state.step) == 5 and np.isfinite(losses).all()
+    assert losses[-1] < losses[0]
+
+
+def test_pretrain_resume(data_dir, params, tmp_path):
+    pcfg = pretrain.tiny().replace(steps=2, ckpt_every=2)
+    first = pretrain.pretrain(CFG, pcfg, data_dir, tmp_path, params=params)
+    resumed = pretrain.pretrain(CFG, pcfg.replace(steps=3), data_dir, tmp_path, resume=True, params=params)
+    assert int(first.step) == 2 and int(resumed.step) == 3
+    steps = [r["step"] for r in pretrain.MetricsLog(tmp_path, tensorboard=False).read()]
+    assert steps == [1, 2, 3]
+    assert (tmp_path / "loss.png").exists()

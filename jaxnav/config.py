@@ -100,7 +100,24 @@ def tiny() -> PolicyConfig:
     )
 
 
-POLICY_PRESETS = {"navdp": navdp, "tiny": tiny}
+def navdp_small() -> PolicyConfig:
+    """NavDP's structure (two ViT encoders, fusion former, 8 frames of memory, 16 decoder layers,
+    so FT2/FT5/FT-All keep their meaning) at a width and image size that fit a 16 MB float32
+    checkpoint; point goals only."""
+    return PolicyConfig(
+        image_size=112,
+        token_dim=96,
+        heads=4,
+        decoder_ff=384,
+        former_ff=384,
+        queries_per_frame=4,
+        vit=ViTConfig(width=96, depth=4, heads=4, mlp=384, pos_grid=8),
+        pixel_goal=False,
+        image_goal=False,
+    )
+
+
+POLICY_PRESETS = {"navdp": navdp, "navdp-small": navdp_small, "tiny": tiny}
 
 
 def policy_preset(name: str) -> PolicyConfig:

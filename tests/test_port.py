@@ -34,7 +34,7 @@ from checkpoints_port import (
     write_state_dict,
 )
 from checkpoints_port.mapping import flatten
-from jaxnav.config import navdp, tiny, to_dict
+from jaxnav.config import navdp, navdp_small, tiny, to_dict
 
 TSV = Path("/work/shared/navdp/state_dict_shapes.tsv")
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,7 +125,7 @@ def test_flax_shapes_shape_level_match_mapping():
     assert not any(p[0] == "decoder_layer" for p in got)
 
 
-@pytest.mark.parametrize("cfg", [tiny(), navdp()], ids=["tiny", "navdp"])
+@pytest.mark.parametrize("cfg", [tiny(), navdp(), navdp_small()], ids=["tiny", "navdp", "navdp-small"])
 def test_flax_model_param_shapes_agree(cfg):
     from jaxnav.model.navdp import param_shapes
 

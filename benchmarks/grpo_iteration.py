@@ -16,7 +16,7 @@ import time
 
 import jax
 
-from benchmarks.sampling import RESULTS, peak_memory_gib
+from benchmarks.sampling import peak_memory_gib, report
 from jaxnav import train
 
 
@@ -48,11 +48,7 @@ def main(argv=None):
              f"| {r['groups']} | {r['ticks']} | {r['collect_time_s']:.1f} | {r['groups'] / r['collect_time_s']:.1f} | "
              f"{r['update_time_s']:.1f} | {epochs_groups / r['update_time_s']:.1f} | "
              f"{peak_memory_gib() or float('nan'):.2f} |"]
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.write:
-        with RESULTS.open("a") as f:
-            f.write("\n" + report)
+    report(lines, args.write)
 
 
 if __name__ == "__main__":

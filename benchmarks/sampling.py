@@ -84,6 +84,15 @@ def make_inputs(cfg: PolicyConfig, b: int, g: int, seed: int = 0):
     return obs, sampler.draw_noise(jax.random.key(seed), cfg, b, g)
 
 
+def report(lines: list[str], write: bool) -> None:
+    """Print a benchmark's Markdown section; with ``write``, append it to RESULTS.md."""
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if write:
+        with RESULTS.open("a") as f:
+            f.write("\n" + text)
+
+
 def peak_memory_gib() -> float | None:
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
@@ -201,11 +210,7 @@ def main(argv=None):
         lines.append(f"Fast mode `{mode}` vs float32 (same noise): max |trajectory error| {traj_err:.2e} m, "
                      f"critic error {critic_err:.2e} of max |critic|.")
     lines.append(f"FLOPs per observation (G={g}): {navdp_flops(cfg, 1, g) / 1e9:.1f} GFLOP (analytic).")
-    report = "\n".join(lines) + "\n"
-    print(report)
-    if args.write:
-        with RESULTS.open("a") as f:
-            f.write("\n" + report)
+    report(lines, args.write)
 
 
 if __name__ == "__main__":

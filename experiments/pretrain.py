@@ -2,6 +2,7 @@
 
     python -m experiments.pretrain collect --scenes cluttered-easy:0,cluttered-easy:1 --envs 8 --ticks 400 --out data/expert
     python -m experiments.pretrain train --data data/expert --out runs/pretrain --policy tiny --preset small [--resume]
+    python -m experiments.pretrain export --run runs/pretrain --out converted/   # params only, for load_policy
 """
 from __future__ import annotations
 
@@ -39,6 +40,11 @@ def parse(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=int)
     t.add_argument("--precision", choices=["float32", "tf32", "bf16"])
     t.add_argument("--freeze-encoders", action="store_true")
+    t.add_argument("--max-minutes", type=float, help="stop (checkpointed) after this long; --resume continues")
+    e = sub.add_parser("export", help="write a run's latest parameters as a converted policy directory")
+    e.add_argument("--run", required=True, help="pretraining run directory")
+    e.add_argument("--out", required=True)
+    e.add_argument("--overwrite", action="store_true")
     return ap.parse_args(argv)
 
 
@@ -56,13 +62,19 @@ def train(args) -> dict:
     if args.freeze_encoders:
         overrides["train_encoders"] = False
     pcfg = pretrain.PRETRAIN_PRESETS[args.preset]().replace(**overrides)
-    state = pretrain.pretrain(policy_preset(args.policy), pcfg, args.data, args.out, resume=args.resume)
+    limit = None if args.max_minutes is None else 60 * args.max_minutes
+    state = pretrain.pretrain(policy_preset(args.policy), pcfg, args.data, args.out, resume=args.resume,
+                              time_limit_s=limit)
     return {"step": int(state.step), "run_dir": args.out}
+
+
+COMMANDS = {"collect": collect, "train": train,
+            "export": lambda a: pretrain.export_policy(a.run, a.out, overwrite=a.overwrite)}
 
 
 def main(argv=None) -> int:
     args = parse(argv)
-    print(json.dumps(collect(args) if args.command == "collect" else train(args)))
+    print(json.dumps(COMMANDS[args.command](args)))
     return 0
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from tqdm.auto import tqdm
 
 from jaxnav import diffusion, sampler
 from jaxnav.collect import policy_observation
-from jaxnav.config import PolicyConfig, to_dict
+from jaxnav.config import PolicyConfig, policy_from_dict, to_dict
 from jaxnav.envs import env_scenes, load_scene
 from jaxnav.model.navdp import NavDP, init_params
 from jaxnav.runlog import Checkpoints, MetricsLog, plot_metrics
@@ -335,8 +336,12 @@ def _tree(state: PretrainState) -> dict:
 
 
 def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume: bool = False,
-             params=None) -> PretrainState:
-    """Train for ``pcfg.steps`` steps (from random init or ``params``); checkpoints, metrics.jsonl, loss.png."""
+             params=None, time_limit_s: float | None = None) -> PretrainState:
+    """Train for ``pcfg.steps`` steps (from random init or ``params``); checkpoints, metrics.jsonl, loss.png.
+
+    With ``time_limit_s`` the loop stops after that many seconds (checkpointing the step it
+    reached), so a run can span time-limited device calls with ``resume=True``.
+    """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     data, grids = load_dataset(data_dir)
@@ -352,13 +357,37 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
         {"pretrain": to_dict(pcfg), "policy_config": to_dict(cfg), "data_dir": str(data_dir),
          "samples": int(len(data["scene"]))}, indent=1))
     step = make_train_step(cfg, pcfg, grids)
+    deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
     for i in tqdm(range(start, pcfg.steps), desc="pretrain", initial=start, total=pcfg.steps):
         state, metrics = step(state, batch_at(data, i, pcfg.batch, pcfg.seed), jax.random.fold_in(key, i))
-        if (i + 1) % pcfg.log_every == 0 or i + 1 == pcfg.steps:
+        last = i + 1 == pcfg.steps or (deadline is not None and time.monotonic() > deadline)
+        if (i + 1) % pcfg.log_every == 0 or last:
             log.write({"step": i + 1} | {k: float(v) for k, v in jax.device_get(metrics).items()}, i + 1)
-        if (i + 1) % pcfg.ckpt_every == 0 or i + 1 == pcfg.steps:
+        if (i + 1) % pcfg.ckpt_every == 0 or last:
             ckpt.save(i + 1, _tree(state), {"step": i + 1, "policy_config": to_dict(cfg)})
             plot_metrics(log.read(), PLOT_KEYS, run_dir / "loss.png", x="step")
+        if last:
+            break
     ckpt.close()
     log.close()
     return state
+
+
+def export_policy(run_dir, out_dir, overwrite: bool = False) -> dict:
+    """The latest parameters of a pretraining run as a converted directory (``load_policy`` reads it)."""
+    from checkpoints_port.convert import save_converted
+
+    run = json.loads((Path(run_dir) / "run.json").read_text())
+    cfg, pcfg = policy_from_dict(run["policy_config"]), PretrainConfig(**run["pretrain"])
+    like = _tree(create_state(jax.eval_shape(lambda: init_params(cfg, jax.random.key(0))), pcfg))
+    like = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like)
+    ckpt = Checkpoints(run_dir)
+    try:
+        restored = ckpt.restore(like)
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise FileNotFoundError(f"{run_dir} has no pretraining checkpoint")
+    step, tree, _ = restored
+    save_converted(out_dir, cfg, jax.device_get(tree["params"]), overwrite=overwrite)
+    return {"step": int(step), "out": str(out_dir)}

@@ -257,15 +257,16 @@ def load_run_policy(run_dir) -> tuple[PolicyConfig, dict]:
         ckpt.close()
     if best is None:
         raise FileNotFoundError(f"{run_dir} has no best checkpoint yet")
-    return pcfg, freeze.merge(best[1]["trainable"], state.frozen)
+    merged = jax.device_get(freeze.merge(best[1]["trainable"], state.frozen))
+    return pcfg, jax.tree.map(jnp.asarray, merged)  # default placement, like every other policy source
 
 
 def initial_policy(cfg: TrainConfig, policy: str | None) -> tuple[PolicyConfig, dict, str]:
     """(config, params, source) from a checkpoint, converted dir or run dir, else a random policy."""
     if policy is None:
         source = f"random:{cfg.policy}:{cfg.seed}"
-        return (*_base_policy(source), source)
-    source = str(Path(policy).resolve())
+    else:
+        source = policy if policy.startswith("random:") else str(Path(policy).resolve())
     return (*_base_policy(source), source)
 
 

@@ -93,3 +93,16 @@ def test_pretrain_resume(data_dir, params, tmp_path):
     steps = [r["step"] for r in pretrain.MetricsLog(tmp_path, tensorboard=False).read()]
     assert steps == [1, 2, 3]
     assert (tmp_path / "loss.png").exists()
+
+
+def test_time_limit_stops_with_a_checkpoint_and_export_loads(data_dir, params, tmp_path):
+    from checkpoints_port import load_policy
+
+    pcfg = pretrain.tiny().replace(steps=100, ckpt_every=50)
+    state = pretrain.pretrain(CFG, pcfg, data_dir, tmp_path / "run", params=params, time_limit_s=0.0)
+    assert int(state.step) == 1  # stopped after the first step, not at 100
+    info = pretrain.export_policy(tmp_path / "run", tmp_path / "policy")
+    assert info["step"] == 1
+    cfg, loaded = load_policy(tmp_path / "policy")
+    assert cfg == CFG
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b)), loaded, state.params)

@@ -127,13 +127,23 @@ def test_make_scene_specs_and_errors(tmp_path):
     assert padded.sizes == (64, 48, 8) and padded.box_valid.sum() == a.box_valid.sum()
     for bad, msg in (("nowhere", "FAMILY:SEED"), ("forest:1", "unknown scene family"), ("home:x", "not an integer"),
                      (f"usd:{tmp_path}/none.usda", "does not exist"), (f"mesh:{tmp_path}/none.obj", "does not exist"),
-                     ("mesh:x.obj?scale", "key=value"), ("usd:x.usda?scale=2", "unknown usd scene option")):
+                     ("mesh:x.obj?scale", "key=value"), ("usd:x.usda?scale=2", "unknown usd scene option"),
+                     ("home:1?distance=5", "MIN-MAX"), ("home:1?distance=6-2", "MIN-MAX"),
+                     ("home:1?seed=3", "unknown family scene option"), ("mesh:x.obj?distance=a-b", "MIN-MAX")):
         with pytest.raises(ValueError, match=msg):
             make_scene(bad, n_episodes=1)
     with pytest.raises(ValueError, match="padded sizes"):
         _overfull()
     with pytest.raises(ValueError, match="different padded sizes"):
         stack_scenes([a, padded])
+
+
+def test_distance_option_changes_only_the_episodes():
+    base, _ = make_scene("cluttered-hard:3", n_episodes=6)
+    short, eps = make_scene("cluttered-hard:3?distance=2-5", n_episodes=6)
+    np.testing.assert_array_equal(base.box_pos, short.box_pos)
+    euclid = np.linalg.norm(eps.goal - eps.start[:, :2], axis=-1)
+    assert np.all((euclid >= 2.0) & (euclid <= 5.0)) and np.all(eps.geodesic >= euclid - 1e-3)
 
 
 def _overfull():

@@ -9,9 +9,10 @@ scenes stack; everything is deterministic in the seed.
 
 ``make_scene(spec)`` takes ``FAMILY:SEED``, ``usd:PATH`` or ``mesh:PATH``; options follow
 a ``?`` as ``key=value`` pairs joined by ``&``: ``episodes=FILE`` (NavDP pairs to use
-instead of sampling), ``seed=N`` (episode sampling of imported scenes), ``up=y|z`` (the
-file's up axis), for meshes ``scale=F`` (metres per file unit, default 1) and for USD
-``meters_per_unit=F`` (overrides the stage's).
+instead of sampling), ``seed=N`` (episode sampling of imported scenes), ``distance=MIN-MAX``
+(start-goal distance range of sampled episodes, m; any spec, e.g. ``cluttered-hard:3?distance=3-6``:
+the same scene with other episodes), ``up=y|z`` (the file's up axis), for meshes ``scale=F``
+(metres per file unit, default 1) and for USD ``meters_per_unit=F`` (overrides the stage's).
 """
 from __future__ import annotations
 
@@ -294,17 +295,32 @@ def home(rng: np.random.Generator, cfg: HomeConfig) -> Scene:
 # --- entry points ---------------------------------------------------------------------------
 
 def generate(family: str, seed: int, n_episodes: int = 100, grid: GridConfig = GridConfig(),
-             config=None) -> tuple[Scene, ep.Episodes]:
-    """Scene ``family`` number ``seed`` and ``n_episodes`` reachable start/goal pairs."""
+             config=None, distance: tuple[float, float] | None = None) -> tuple[Scene, ep.Episodes]:
+    """Scene ``family`` number ``seed`` and ``n_episodes`` reachable start/goal pairs
+    (start-goal distance in ``distance``, default the family's)."""
     if family not in FAMILIES:
         raise ValueError(f"unknown scene family {family!r}; known: {', '.join(FAMILIES)}, usd:PATH, mesh:PATH")
     cfg = config or FAMILIES[family]
     rng = _rng(family, seed)
     scene = (home if isinstance(cfg, HomeConfig) else cluttered)(rng, cfg)
-    return scene, ep.sample(occupancy(scene, grid), rng, n_episodes, *cfg.distance)
+    return scene, ep.sample(occupancy(scene, grid), rng, n_episodes, *(distance or cfg.distance))
 
 
-_OPTIONS = {"usd": {"episodes", "seed", "up", "meters_per_unit"}, "mesh": {"episodes", "seed", "up", "scale"}}
+_OPTIONS = {"usd": {"episodes", "seed", "up", "meters_per_unit", "distance"},
+            "mesh": {"episodes", "seed", "up", "scale", "distance"}, "family": {"distance"}}
+
+
+def _distance(spec: str, opts: dict[str, str]) -> tuple[float, float] | None:
+    if "distance" not in opts:
+        return None
+    lo, sep, hi = opts["distance"].partition("-")
+    try:
+        rng = (float(lo), float(hi))
+    except ValueError:
+        rng = None
+    if not sep or rng is None or not 0 <= rng[0] < rng[1]:
+        raise ValueError(f"scene option distance={opts['distance']!r} in {spec!r} is not MIN-MAX metres")
+    return rng
 
 
 def _options(kind: str, spec: str) -> tuple[str, dict[str, str]]:
@@ -324,7 +340,8 @@ def _imported(scene: Scene, opts, n_episodes, grid, distance=(3.0, 15.0)):
     g = occupancy(scene, grid)
     if "episodes" in opts:
         return scene, ep.from_pairs(ep.read_pairs(opts["episodes"]), g)
-    return scene, ep.sample(g, np.random.default_rng(int(opts.get("seed", 0))), n_episodes, *distance)
+    return scene, ep.sample(g, np.random.default_rng(int(opts.get("seed", 0))), n_episodes,
+                            *(_distance("", opts) or distance))
 
 
 def make_scene(spec: str, n_episodes: int = 100, sizes=None, grid: GridConfig = GridConfig()
@@ -336,6 +353,7 @@ def make_scene(spec: str, n_episodes: int = 100, sizes=None, grid: GridConfig = 
         raise ValueError(f"scene spec {spec!r} is not FAMILY:SEED, usd:PATH or mesh:PATH")
     if kind in ("usd", "mesh"):
         path, opts = _options(kind, rest)
+        _distance(spec, opts)  # a bad range fails before the file is read
         if kind == "usd":
             from mjx_envs.scene.usd import load_usd
             mpu = opts.get("meters_per_unit")
@@ -345,9 +363,10 @@ def make_scene(spec: str, n_episodes: int = 100, sizes=None, grid: GridConfig = 
             scene = load_mesh(path, scale=float(opts.get("scale", 1.0)), up=opts.get("up", "z"))
         scene, eps = _imported(scene, opts, n_episodes, grid)
     else:
+        number, opts = _options("family", rest)
         try:
-            seed = int(rest)
+            seed = int(number)
         except ValueError:
-            raise ValueError(f"scene spec {spec!r}: seed {rest!r} is not an integer") from None
-        scene, eps = generate(kind, seed, n_episodes, grid)
+            raise ValueError(f"scene spec {spec!r}: seed {number!r} is not an integer") from None
+        scene, eps = generate(kind, seed, n_episodes, grid, distance=_distance(spec, opts))
     return (scene if sizes is None else pad_scene(scene, sizes)), eps

@@ -105,7 +105,12 @@ def bench_jax(cfg, params_by_precision, b, g, reps):
     for precision, params in params_by_precision.items():
         def run():
             return sampler.sample(params, cfg, obs, noise, precision=precision).trajectories.block_until_ready()
-        rows[precision] = median_time(run, reps)
+        t0 = time.perf_counter()
+        run()
+        compile_s = time.perf_counter() - t0
+        rows[precision] = median_time(run, reps, warmup=1)
+        print(f"  B={b} jax {precision}: first call (compile) {compile_s:.1f} s, median {rows[precision] * 1e3:.2f} ms",
+              flush=True)
     return rows, peak_memory_gib()
 
 

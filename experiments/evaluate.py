@@ -17,7 +17,8 @@ def parse(argv=None):
     ap = argparse.ArgumentParser(description="SR / SPL / collisions of a NavDP policy on fixed episodes")
     ap.add_argument("--policy", help="NavDP .ckpt, converted dir or training run dir (default: random --preset)")
     ap.add_argument("--preset", default="navdp", help="policy preset for a random policy")
-    ap.add_argument("--scenes", default="unseen", help="seen | unseen | comma-separated scene specs")
+    ap.add_argument("--scenes", default="unseen",
+                    help="seen | unseen (cluttered-hard) | home-seen | home-unseen | comma-separated scene specs")
     ap.add_argument("--seeds", default="1234,42,10")
     ap.add_argument("--episodes", type=int, default=8, help="episodes per scene")
     ap.add_argument("--max-time", type=float, default=120.0, help="episode timeout, s")

@@ -1,6 +1,6 @@
 """Quickstart: the shipped pretrained policy, evaluated before and after a short GRPO fine-tune.
 
-    python -m experiments.quickstart [--out runs/quickstart]          # ~15 min on a 2-core CPU
+    python -m experiments.quickstart [--out runs/quickstart]          # ~12 min on a 2-core CPU
     python -m experiments.quickstart --iterations 2 --eval-episodes 4 # longer
     python -m experiments.quickstart --tiny --max-time 1               # minutes: the code path only
 
@@ -8,14 +8,16 @@ Loads ``jaxnav/pretrained/navdp_small`` (or ``--policy``), evaluates it on held-
 fine-tunes it with GRPO (FT5) on a small pool of training scenes, evaluates the fine-tuned
 policy on the same episodes and seeds, and writes ``OUT/summary.json`` (``{"before": ...,
 "after": ...}`` with ``success_rate``, ``spl``, ``collisions_per_episode``), ``OUT/summary.md``,
-the training run (``OUT/train``: metrics.jsonl, metrics.png, checkpoints) and trajectory-bundle
-pictures (``OUT/before``, ``OUT/after``). A few short episodes: a smoke run, not a result.
+``OUT/before_after.png``, the training run (``OUT/train``: metrics.jsonl, metrics.png,
+checkpoints) and trajectory-bundle pictures (``OUT/before``, ``OUT/after``). A few short
+episodes: a smoke run, not a result.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -74,6 +76,22 @@ def table(before: dict, after: dict, episodes: int) -> str:
             + "\n".join(rows) + "\n")
 
 
+def plot(summary: dict, out_png: Path) -> None:
+    """Bar chart of the before/after metrics."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(3 * len(METRICS), 3))
+    for ax, k in zip(axes, METRICS):
+        ax.bar(["pretrained", "GRPO-FT5"], [summary["before"][k], summary["after"][k]], color=["#888", "#2a7"])
+        ax.set_title(k)
+    fig.suptitle(f"smoke run: {summary['episodes']} episodes, seed {summary['seed']}")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+
+
 def run(args, source: str, pcfg, params) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -81,6 +99,7 @@ def run(args, source: str, pcfg, params) -> dict:
     specs = tuple(s for s in args.eval_scenes.split(",") if s)
     t0 = time.perf_counter()
     before = evaluate.evaluate(params, pcfg, specs, [args.seed], ecfg, out / "before")["mean"]
+    shutil.rmtree(out / "train", ignore_errors=True)  # a fresh run: no best checkpoint of an earlier one
     train.train(cfg, out / "train", policy=source)
     _, tuned = train.load_run_policy(out / "train")
     after = evaluate.evaluate(tuned, pcfg, specs, [args.seed], ecfg, out / "after")["mean"]
@@ -89,6 +108,7 @@ def run(args, source: str, pcfg, params) -> dict:
                "seed": args.seed, "wall_time_s": time.perf_counter() - t0, "smoke_run": True}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "summary.md").write_text(table(summary["before"], summary["after"], summary["episodes"]))
+    plot(summary, out / "before_after.png")
     return summary
 
 

@@ -24,7 +24,9 @@ from mjx_envs import task, wrappers
 
 SEEN = tuple(f"cluttered-hard:{i}" for i in range(8))  # the training pool of `train.paper()`
 UNSEEN = tuple(f"cluttered-hard:{i}" for i in range(100, 104))
-SPLITS = {"seen": SEEN, "unseen": UNSEEN}
+HOME_SEEN = tuple(f"home:{i}" for i in range(8))  # the training pool of `train.paper_home()`
+HOME_UNSEEN = tuple(f"home:{i}" for i in range(100, 104))
+SPLITS = {"seen": SEEN, "unseen": UNSEEN, "home-seen": HOME_SEEN, "home-unseen": HOME_UNSEEN}
 
 
 @dataclass(frozen=True)

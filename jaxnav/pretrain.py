@@ -151,8 +151,15 @@ def load_dataset(data_dir) -> tuple[dict, dict]:
     paths = sorted(data_dir.glob("shard_*.npz"))
     if not paths:
         raise FileNotFoundError(f"no shard_*.npz in {data_dir}")
-    shards = [dict(np.load(p)) for p in paths]
-    data = {k: np.concatenate([s[k] for s in shards]) for k in shards[0]}
+    sizes = [len(np.load(p)["scene"]) for p in paths]
+    data, start = None, 0
+    for p, n in zip(paths, sizes):  # filled shard by shard: peak memory is the dataset plus one shard
+        with np.load(p) as shard:
+            if data is None:
+                data = {k: np.empty((sum(sizes), *shard[k].shape[1:]), shard[k].dtype) for k in shard.files}
+            for k in shard.files:
+                data[k][start:start + n] = shard[k]
+        start += n
     return data, dict(np.load(data_dir / "grids.npz"))
 
 
@@ -344,7 +351,9 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
     data, grids = load_dataset(data_dir)
+    tqdm.write(f"loaded {len(data['scene'])} samples from {data_dir} in {time.perf_counter() - t0:.1f} s")
     key = jax.random.key(pcfg.seed)
     state = create_state(init_params(cfg, key) if params is None else params, pcfg)
     ckpt, log = Checkpoints(run_dir), MetricsLog(run_dir)
@@ -358,8 +367,11 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
          "samples": int(len(data["scene"]))}, indent=1))
     step = make_train_step(cfg, pcfg, grids)
     deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
+    t0 = time.perf_counter()
     for i in tqdm(range(start, pcfg.steps), desc="pretrain", initial=start, total=pcfg.steps):
         state, metrics = step(state, batch_at(data, i, pcfg.batch, pcfg.seed), jax.random.fold_in(key, i))
+        if i == start:
+            tqdm.write(f"first step (compilation included): {time.perf_counter() - t0:.1f} s")
         last = i + 1 == pcfg.steps or (deadline is not None and time.monotonic() > deadline)
         if (i + 1) % pcfg.log_every == 0 or last:
             log.write({"step": i + 1} | {k: float(v) for k, v in jax.device_get(metrics).items()}, i + 1)

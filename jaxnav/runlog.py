@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections import deque
 from pathlib import Path
 
@@ -18,8 +19,12 @@ class MetricsLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tb = None
         if tensorboard:
-            from tensorboardX import SummaryWriter
-            self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:  # metrics.jsonl stays the record; TensorBoard is a mirror
+                warnings.warn("tensorboardX is not installed: no TensorBoard logs (metrics.jsonl is written)")
+            else:
+                self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
 
     def write(self, record: dict, step: int) -> None:
         record = {k: _plain(v) for k, v in record.items()}

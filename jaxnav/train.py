@@ -64,6 +64,11 @@ def paper() -> TrainConfig:
     return TrainConfig()
 
 
+def paper_home() -> TrainConfig:
+    """The paper's settings on a pool of `home` scenes."""
+    return TrainConfig(scene_pool=tuple(f"home:{i}" for i in range(8)))
+
+
 def tiny() -> TrainConfig:
     """A CPU-sized run: tiny policy, two short iterations on the same two scenes."""
     return TrainConfig(
@@ -73,7 +78,7 @@ def tiny() -> TrainConfig:
         update=UpdateConfig(micro_groups=8), eval_every=2, eval_groups=16, best_window=2)
 
 
-TRAIN_PRESETS = {"paper": paper, "tiny": tiny}
+TRAIN_PRESETS = {"paper": paper, "paper-home": paper_home, "tiny": tiny}
 
 
 class TrainingDiverged(RuntimeError):

@@ -2,13 +2,14 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from checkpoints_port import load_policy
 from experiments import quickstart
 from jaxnav import pretrained, sampler
 from jaxnav.config import navdp_small
-from checkpoints_port import load_policy
 
 
 def test_quickstart_tiny_end_to_end(tmp_path, capsys):
@@ -20,10 +21,29 @@ def test_quickstart_tiny_end_to_end(tmp_path, capsys):
         assert set(summary[phase]) == set(quickstart.METRICS)
         assert 0.0 <= summary[phase]["success_rate"] <= 1.0 and summary[phase]["collisions_per_episode"] >= 0.0
     assert summary["episodes"] == 2 and summary["smoke_run"] is True
-    assert (out / "train" / "metrics.png").exists() and list((out / "before").glob("bundle_*.png"))
+    assert (out / "train" / "metrics.png").exists() and (out / "before_after.png").exists()
+    assert list((out / "before").glob("bundle_*.png"))
     assert "| GRPO-FT5 | 2 |" in capsys.readouterr().out
 
 
 def test_missing_policy_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="cannot load policy"):
         quickstart.main(["--policy", str(tmp_path / "nope"), "--out", str(tmp_path / "qs")])
+
+
+def test_shipped_policy_loads_and_heads_for_a_goal_in_free_space():
+    cfg, params = load_policy(pretrained.path())
+    assert cfg == navdp_small()
+    s = cfg.image_size
+    obs = sampler.Observation(images=jnp.full((1, cfg.memory_size, s, s, 3), 0.5),
+                              depth=jnp.full((1, s, s, 1), 5.0), goal=jnp.array([[3.0, 0.0, 1.0]]))
+    out = sampler.sample(params, cfg, obs, sampler.draw_noise(jax.random.key(0), cfg, 1, 8))
+    assert out.trajectories.shape == (1, 8, 24, 3) and np.isfinite(np.asarray(out.critic)).all()
+    end = np.asarray(out.trajectories[0, :, -1, :2])
+    assert np.median(end[:, 0]) > 0.5 and np.median(np.abs(end[:, 1])) < 1.0  # forward, towards (3, 0)
+
+
+def test_missing_shipped_policy_is_named(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained, "ROOT", tmp_path)
+    with pytest.raises(FileNotFoundError, match="no shipped policy 'navdp_small'"):
+        pretrained.path()

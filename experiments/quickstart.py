@@ -1,6 +1,6 @@
 """Quickstart: the shipped pretrained policy, evaluated before and after a short GRPO fine-tune.
 
-    python -m experiments.quickstart [--out runs/quickstart]          # ~12 min on a 2-core CPU
+    python -m experiments.quickstart [--out runs/quickstart]          # ~9 min on a 2-core CPU
     python -m experiments.quickstart --iterations 2 --eval-episodes 4 # longer
     python -m experiments.quickstart --tiny --max-time 1               # minutes: the code path only
 
@@ -62,7 +62,7 @@ def configs(args) -> tuple[train.TrainConfig, evaluate.EvalConfig]:
         iterations=args.iterations, scene_pool=scenes, window=len(scenes),
         collect=CollectConfig(episodes=args.train_episodes, num_envs=args.num_envs, store_every=args.store_every,
                               max_episode_time=args.max_time, episodes_per_scene=8),
-        grpo=GRPOConfig(lr=1e-4, minibatch_groups=16, epochs=1, capacity_episodes=16),
+        grpo=GRPOConfig(lr=1e-4, minibatch_groups=16, epochs=1, capacity_episodes=16),  # 10x the paper: one short iteration
         update=UpdateConfig(micro_groups=8, precision="float32"), eval_every=2, eval_groups=16, best_window=2)
     return cfg, ecfg
 

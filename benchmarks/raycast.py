@@ -96,8 +96,8 @@ def bench_mjx(s, pos, xmat, size, repeats, cfg):
     from mujoco import mjx
 
     m, d = _model(s)
-    mm = mjx.put_model(m)
-    dd = mjx.forward(mm, mjx.put_data(m, d))
+    mujoco.mj_forward(m, d)  # geom poses on the CPU: mjx.forward cannot scan a model without DoFs
+    mm, dd = mjx.put_model(m), mjx.put_data(m, d)
     vec = jnp.asarray(np.stack([_rays(x, *size, cfg) for x in xmat]), jnp.float32)  # (B, R, 3)
     per_ray = jax.vmap(lambda p, v: mjx.ray(mm, dd, p, v)[0], in_axes=(None, 0))
     f = jax.jit(jax.vmap(per_ray))

@@ -83,27 +83,39 @@ def make_tick(policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.R
 
 
 class Collector:
-    """Builds batched envs for a window of scenes and collects episodes into a buffer."""
+    """Builds batched envs for a window of scenes and collects episodes into a buffer.
 
-    def __init__(self, policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.RewardConfig, k_prime: int):
+    With ``pool`` (every scene spec the windows draw from) all windows are padded to one
+    size, so the jitted tick compiles once for the whole run rather than once per window.
+    """
+
+    def __init__(self, policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.RewardConfig, k_prime: int,
+                 pool: tuple[str, ...] | None = None):
+        from jaxnav.envs import pool_sizes
         self.policy_cfg, self.cfg, self.reward_cfg, self.k_prime = policy_cfg, cfg, reward_cfg, k_prime
-        self._envs = {}
+        self.sizes = None if pool is None else pool_sizes(tuple(pool), cfg.episodes_per_scene)
+        self._ticks = {}  # padded scene sizes -> (jitted reset, jitted tick)
 
     def _env(self, scenes: tuple[str, ...]):
-        if scenes not in self._envs:
-            from jaxnav.envs import batched_env
-            env, scene_batch, pools = batched_env(scenes, self.cfg.num_envs, self.cfg.max_episode_time,
-                                                  self.cfg.episodes_per_scene)
+        from jaxnav.envs import batched_env, env_scenes
+        scene_batch, pools, template = env_scenes(scenes, self.cfg.num_envs, self.cfg.episodes_per_scene, self.sizes)
+        if template.sizes not in self._ticks:
+            env = batched_env(template, self.cfg.max_episode_time)
             tick = make_tick(self.policy_cfg, self.cfg, self.reward_cfg, self.k_prime, env)
-            self._envs = {scenes: (env, jax.jit(env.reset), tick, scene_batch, pools)}
-        return self._envs[scenes]
+            self._ticks[template.sizes] = (jax.jit(env.reset), tick)
+        return (*self._ticks[template.sizes], scene_batch, pools)
 
     def collect(self, params, scenes: tuple[str, ...], buffer, key, desc: str = "collect") -> dict:
         """Run until ``cfg.episodes`` episodes finish; returns collection statistics."""
         cfg = self.cfg
-        env, reset, tick, scene_batch, pools = self._env(tuple(scenes))
+        reset, tick, scene_batch, pools = self._env(tuple(scenes))
+        # Params and env state committed to one device: a mix (mesh-replicated or committed
+        # params, uncommitted state) makes the tick's outputs placed unlike its first inputs,
+        # and its second call compile again.
+        device = jax.devices()[0]
+        params = jax.device_put(params, device)
         k_reset, k_ticks = jax.random.split(key)
-        state = reset(jax.random.split(k_reset, cfg.num_envs), scene_batch, pools)
+        state = jax.device_put(reset(jax.random.split(k_reset, cfg.num_envs), scene_batch, pools), device)
         episode_ids = np.arange(cfg.num_envs)
         next_id, finished, reward_sum, groups_stored, t0 = cfg.num_envs, [], 0.0, 0, time.perf_counter()
         with tqdm(total=cfg.episodes, desc=desc, leave=False) as bar:

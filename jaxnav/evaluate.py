@@ -75,7 +75,9 @@ def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed:
     n = len(specs) * cfg.episodes_per_scene
     pg, scenes, episodes, reset, step = _setup(policy_cfg, tuple(specs), cfg)
     key = jax.random.key(seed)
-    states = reset(jax.random.split(key, n), scenes, episodes)
+    device = jax.devices()[0]  # params and states committed alike: the step then compiles once
+    params = jax.device_put(params, device)
+    states = jax.device_put(reset(jax.random.split(key, n), scenes, episodes), device)
     max_ticks = int(round(cfg.max_episode_time / pg.cfg.tick))
     paths, shots = [np.asarray(states.pose[:, :2])], []
     for t in tqdm(range(max_ticks), desc=f"eval seed {seed}", leave=False):

@@ -121,7 +121,7 @@ class Trainer:
         self.state = create_train_state(params, cfg.grpo)
         self.update = make_update(policy_cfg, cfg.grpo, cfg.update)
         self.score = make_scorer(policy_cfg, cfg)
-        self.collector = Collector(policy_cfg, cfg.collect, cfg.reward, cfg.grpo.k_prime)
+        self.collector = Collector(policy_cfg, cfg.collect, cfg.reward, cfg.grpo.k_prime, pool=cfg.scene_pool)
         self.buffer = GroupBuffer(self.run_dir / "buffer", cfg.grpo.capacity_episodes)
         self.ckpt = Checkpoints(self.run_dir)
         self.log = MetricsLog(self.run_dir)

@@ -11,8 +11,10 @@ from jaxnav.model.navdp import init_params
 
 def test_evaluate_writes_metrics_tables_and_pictures(tmp_path):
     cfg = evaluate.EvalConfig(episodes_per_scene=2, max_episode_time=1.0, pictures=1)
-    params = init_params(tiny(), jax.random.key(0))
+    params = jax.device_put(init_params(tiny(), jax.random.key(0)), jax.devices()[0])  # committed, as restored
     summary = evaluate.evaluate(params, tiny(), ("cluttered-easy:0",), [1, 2], cfg, tmp_path)
+    *_, step = evaluate._setup(tiny(), ("cluttered-easy:0",), cfg)
+    assert step._cache_size() == 1  # one compilation for every tick of both seeds
     assert summary["episodes"] == 4 and set(summary["per_seed"]) == {1, 2}
     for m in summary["per_seed"].values():
         assert 0.0 <= m["success_rate"] <= 1.0 and 0.0 <= m["spl"] <= m["success_rate"] + 1e-9

@@ -61,23 +61,29 @@ class MultiheadAttention(nn.Module):
         self.in_proj_bias = self.param("in_proj_bias", nn.initializers.zeros, (3 * self.dim,))
         self.out_proj = nn.Dense(self.dim, dtype=self.dtype)
 
-    def _project(self, x: jnp.ndarray, i: int) -> jnp.ndarray:
+    def _project(self, x: jnp.ndarray, first: int, last: int) -> list[jnp.ndarray]:
+        """Projections ``first``..``last - 1`` (0 = q, 1 = k, 2 = v) of x [..., S, D] in one matmul
+        (packed like torch, so XLA has no slices of the weight to merge), each [..., S, H, hd]."""
         d = self.dim
-        w = self.in_proj_weight[i * d:(i + 1) * d].astype(self.dtype)
-        b = self.in_proj_bias[i * d:(i + 1) * d].astype(self.dtype)
+        w = self.in_proj_weight[first * d:last * d].astype(self.dtype)
+        b = self.in_proj_bias[first * d:last * d].astype(self.dtype)
         y = jnp.einsum("...sd,ed->...se", x.astype(self.dtype), w) + b
-        return y.reshape(*y.shape[:-1], self.heads, d // self.heads)
+        return [p.reshape(*p.shape[:-1], self.heads, d // self.heads) for p in jnp.split(y, last - first, axis=-1)]
 
     def kv(self, memory: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         """Keys and values of ``memory`` [..., S, D] -> two [..., S, H, hd]."""
-        return self._project(memory, 1), self._project(memory, 2)
+        k, v = self._project(memory, 1, 3)
+        return k, v
 
     def __call__(self, x: jnp.ndarray, memory: jnp.ndarray | None = None,
                  kv: tuple[jnp.ndarray, jnp.ndarray] | None = None, bias: jnp.ndarray | None = None) -> jnp.ndarray:
         """Attend from x [..., T, D] to ``memory`` (default x) or precomputed ``kv``."""
-        if kv is None:
-            kv = self.kv(x if memory is None else memory)
-        out = attend(self._project(x, 0), *kv, bias=bias)
+        if kv is None and memory is None:
+            q, *kv = self._project(x, 0, 3)
+        else:
+            kv = self.kv(memory) if kv is None else kv
+            (q,) = self._project(x, 0, 1)
+        out = attend(q, *kv, bias=bias)
         return self.out_proj(out.reshape(*out.shape[:-2], self.dim))
 
 

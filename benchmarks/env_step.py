@@ -5,7 +5,8 @@
 Each batch holds different scenes of one family (seeds 0..B-1), every env at its first
 episode's start, driving a fixed forward trajectory (the policy is not timed). Reported:
 full ticks (``VmapWrapper(AutoResetWrapper(PointGoal))``), and the parts alone: physics +
-MPC (``advance``) and camera (``observe``).
+MPC (``advance``), camera (``observe``), and within ``advance`` the MPC solves and the MJX
+physics steps of one tick each alone.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_envs import mpc
 from mjx_envs.scene.core import stack_scenes
 from mjx_envs.scene.episodes import stack_episodes
 from mjx_envs.scene.families import make_scene
@@ -50,11 +52,18 @@ def bench(family: str, batch: int, ticks: int) -> dict:
     full = jax.jit(lambda s: venv.step(s, traj))
     advance = jax.jit(lambda s: jax.vmap(env.advance)(s, traj))
     observe = jax.jit(jax.vmap(env.observe))
+    n = env.cfg.controls_per_tick
+    paths = jax.vmap(mpc.trajectory_to_path)(traj[..., :2], states.env.pose)
+    solve = jax.vmap(lambda path, pose, u: mpc.control(env.cfg.mpc, path, pose, u))
+    control_only = jax.jit(lambda u: jax.lax.fori_loop(0, n, lambda _, u: solve(paths, states.env.pose, u), u))
+    physics_only = jax.jit(jax.vmap(lambda scene, d: jax.lax.fori_loop(
+        0, n, lambda _, d: env.physics.step(env.physics.model_for(scene), d, 0.3, 0.1)[0], d)))
     t0 = time.perf_counter()
     jax.block_until_ready(full(states))
     compile_s = time.perf_counter() - t0
     rates = {"full": _rate(full, states, ticks), "physics+mpc": _rate(advance, states.env, ticks),
-             "camera": _rate(observe, states.env, ticks)}
+             "camera": _rate(observe, states.env, ticks), "mpc": _rate(control_only, states.env.controls, ticks),
+             "physics": _rate(lambda d: physics_only(states.env.scene, d), states.env.data, ticks)}
     return {"batch": batch, "compile_s": compile_s, **rates}
 
 
@@ -69,11 +78,11 @@ def main(argv=None):
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {dev.device_kind}   family: {args.family}   jax {jax.__version__}")
     print(f"{'batch':>6} {'ticks/s':>9} {'env steps/s':>12} {'phys+mpc ticks/s':>17} {'camera ticks/s':>15} "
-          f"{'compile s':>10}")
+          f"{'mpc ticks/s':>12} {'physics ticks/s':>16} {'compile s':>10}")
     for b in batches:
         r = bench(args.family, b, ticks)
         print(f"{b:>6} {r['full']:>9.2f} {r['full'] * b:>12.1f} {r['physics+mpc']:>17.2f} {r['camera']:>15.2f} "
-              f"{r['compile_s']:>10.1f}", flush=True)
+              f"{r['mpc']:>12.2f} {r['physics']:>16.2f} {r['compile_s']:>10.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ against float32 on identical noise.
 
     python -m benchmarks.sampling --batches 1,8,32,128 --write   # GPU
     python -m benchmarks.sampling --preset tiny --batches 1 --reps 2   # smoke
+    python -m benchmarks.sampling --breakdown --batches 1,32 --precisions bf16   # where the time goes
 """
 from __future__ import annotations
 
@@ -128,6 +129,27 @@ def fast_mode_error(cfg, params_by_precision, b, g):
     return out
 
 
+def breakdown(cfg, params, b, g, precision, reps):
+    """Milliseconds of the sampler's parts, each its own program: encoders, per-layer cross
+    keys/values, the K-step chain, and the critic pass (their sum exceeds ``sample`` by the
+    extra launches and transfers)."""
+    obs, noise = make_inputs(cfg, b, g)
+    with sampler._precision(precision):
+        encode = jax.jit(lambda p, o: sampler.encode(p, cfg, o, "pointgoal", precision))
+        memory, goal = encode(params, obs)
+        static = jax.jit(lambda p, m, gl: sampler._apply(sampler._model(cfg, precision), p,
+                                                         sampler.NavDP.static_cond_kv, gl, m))
+        chain = jax.jit(lambda p, m, gl, n: sampler.denoise(p, cfg, m, gl, n, precision)[0])
+        kv = static(params, memory, goal)
+        actions = chain(params, memory, goal, noise)
+        critic = jax.jit(lambda p, a, kv: sampler.score(p, cfg, a, kv, precision))
+        parts = {"encoders": lambda: encode(params, obs),
+                 "cross k/v": lambda: static(params, memory, goal),
+                 f"chain ({cfg.diffusion_steps} steps)": lambda: chain(params, memory, goal, noise),
+                 "critic": lambda: critic(params, actions, kv)}
+        return {name: 1e3 * median_time(lambda: jax.block_until_ready(fn()), reps) for name, fn in parts.items()}
+
+
 # -- PyTorch reference ------------------------------------------------------------------------
 def torch_reference(cfg: PolicyConfig):
     import torch
@@ -177,6 +199,7 @@ def main(argv=None):
     ap.add_argument("--torch-batches", default=None, help="batches for the PyTorch baseline (default: all)")
     ap.add_argument("--precisions", default=None, help="default: float32,tf32,bf16 on GPU, float32 on CPU")
     ap.add_argument("--write", action="store_true", help="append the table to benchmarks/RESULTS.md")
+    ap.add_argument("--breakdown", action="store_true", help="time the sampler's parts instead (JAX only)")
     args = ap.parse_args(argv)
 
     cfg, g = policy_preset(args.preset), args.samples
@@ -187,6 +210,8 @@ def main(argv=None):
     precisions = (args.precisions or ("float32,tf32,bf16" if on_gpu else "float32")).split(",")
     params = init_params(cfg, jax.random.key(0))
     by_precision = {p: sampler.cast_params(params, p) for p in precisions}
+    if args.breakdown:
+        return report_breakdown(cfg, by_precision, batches, g, args, dev)
     rate = matmul_rate() if on_gpu else None
     torch_ref = torch_reference(cfg) if torch_batches else None
 
@@ -215,6 +240,17 @@ def main(argv=None):
         lines.append(f"Fast mode `{mode}` vs float32 (same noise): max |trajectory error| {traj_err:.2e} m, "
                      f"critic error {critic_err:.2e} of max |critic|.")
     lines.append(f"FLOPs per observation (G={g}): {navdp_flops(cfg, 1, g) / 1e9:.1f} GFLOP (analytic).")
+    report(lines, args.write)
+
+
+def report_breakdown(cfg, by_precision, batches, g, args, dev):
+    lines = [f"### Sampler breakdown, preset `{args.preset}`, G={g} on {dev.device_kind} ({time.strftime('%Y-%m-%d')})",
+             "", "| B | mode | part | ms |", "|---|---|---|---|"]
+    for b in batches:
+        for precision, params in by_precision.items():
+            for part, ms in breakdown(cfg, params, b, g, precision, args.reps).items():
+                lines.append(f"| {b} | {precision} | {part} | {ms:.2f} |")
+                print(lines[-1], flush=True)
     report(lines, args.write)
 
 

@@ -5,7 +5,10 @@ tick stores each running env's observation and the expert's 24-waypoint trajecto
 label) in ``shard_XXXXX.npz`` (written atomically), and ``grids.npz`` holds every scene's
 occupancy grid and clearance field for the critic's labels.
 
-Shard fields (N samples): ``frames`` [N, M, S, S, 3] uint8 (oldest first), ``depth``
+Shard fields (N samples): ``frame`` [N, S, S, 3] uint8, the sample's current RGB frame,
+``history`` [N, M] int64, the dataset-wide sample indices whose frames make its M-frame
+memory (oldest first, the sample itself last, -1 where the episode had not begun: NavDP's
+zero padding), so each frame is stored once rather than M times; ``depth``
 [N, S, S, 1] metres, ``goal`` [N, 3] (x, y, 1) robot frame, ``trajectory`` [N, 24, 3]
 (cumulative robot-frame waypoints), ``pose`` [N, 3] world (x, y, yaw), ``target`` [N, 2]
 world goal, ``scene`` [N] index into ``grids.npz``'s ``specs``.
@@ -74,18 +77,36 @@ def _make_tick(venv, image_size: int):
     @jax.jit
     def tick(states, plans):
         obs = states.obs
-        frames, depth = obs.frames, obs.depth
-        if frames.shape[-2] != image_size:
-            n, m = frames.shape[:2]
-            frames = jnp.round(jax.image.resize(obs.rgb, (n, m, image_size, image_size, 3), "linear") * 255)
-            frames = jnp.clip(frames, 0, 255).astype(jnp.uint8)
+        frame, depth = obs.frames[:, -1], obs.depth  # the current frame; older ones are earlier samples'
+        if frame.shape[-2] != image_size:
+            n = frame.shape[0]
+            frame = jnp.round(jax.image.resize(frame / 255.0, (n, image_size, image_size, 3), "linear") * 255)
+            frame = jnp.clip(frame, 0, 255).astype(jnp.uint8)
             depth = jax.image.resize(depth, (n, image_size, image_size, 1), "linear")
         traj = jax.vmap(expert.act)(plans, states.pose)
-        record = {"frames": frames, "depth": depth, "goal": obs.goal, "trajectory": traj, "pose": states.pose,
+        record = {"frame": frame, "depth": depth, "goal": obs.goal, "trajectory": traj, "pose": states.pose,
                   "target": states.episode.goal, "valid": ~states.done}
         return venv.step(states, traj), record
 
     return tick
+
+
+class _FrameHistory:
+    """Per env, the dataset indices of its episode's latest ``memory`` samples (its frame queue)."""
+
+    def __init__(self, n_envs: int, memory: int):
+        self.ids = np.full((n_envs, memory), -1, np.int64)
+        self.next = 0
+
+    def add(self, valid) -> np.ndarray:
+        """Indices for this tick's valid samples (env order); returns their histories [n_valid, M]."""
+        envs = np.flatnonzero(valid)
+        self.ids[envs] = np.concatenate([self.ids[envs, 1:], self.next + np.arange(len(envs))[:, None]], 1)
+        self.next += len(envs)
+        return self.ids[envs].copy()
+
+    def restart(self, done) -> None:
+        self.ids[np.asarray(done)] = -1
 
 
 def _write_shard(out_dir: Path, index: int, records: list[dict], scene_of_env) -> int:
@@ -128,9 +149,13 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
 
     states, plans = start(None, None)
     records, samples, shards, restarts = [], 0, 0, 0
+    history = _FrameHistory(n_envs, memory)
     for t in tqdm(range(ticks), desc="collect expert"):
         states, rec = tick(states, plans)
-        records.append(jax.device_get(rec))
+        rec = jax.device_get(rec)
+        rec["history"] = np.full((n_envs, memory), -1, np.int64)
+        rec["history"][rec["valid"]] = history.add(rec["valid"])
+        records.append(rec)
         if len(records) == shard_ticks or t == ticks - 1:
             samples += _write_shard(out_dir, shards, records, scene_of_env)
             shards, records = shards + 1, []
@@ -138,6 +163,7 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
         if done.any() and t < ticks - 1:
             counter += done
             restarts += int(done.sum())
+            history.restart(done)
             states, plans = start(states, jnp.asarray(done))
     info = {"samples": samples, "shards": shards, "restarts": restarts, "specs": list(specs), "n_envs": n_envs,
             "ticks": ticks, "image_size": image_size, "memory": memory, "seed": seed}
@@ -151,6 +177,10 @@ def load_dataset(data_dir) -> tuple[dict, dict]:
     paths = sorted(data_dir.glob("shard_*.npz"))
     if not paths:
         raise FileNotFoundError(f"no shard_*.npz in {data_dir}")
+    with np.load(paths[0]) as first:
+        if "history" not in first.files:
+            raise ValueError(f"{paths[0]} has fields {sorted(first.files)}: an old-format shard (whole frame "
+                             "queues); collect the data again with this version")
     sizes = [len(np.load(p)["scene"]) for p in paths]
     data, start = None, 0
     for p, n in zip(paths, sizes):  # filled shard by shard: peak memory is the dataset plus one shard
@@ -332,10 +362,19 @@ def make_train_step(cfg: PolicyConfig, pcfg: PretrainConfig, grids: dict):
     return lambda state, batch, key: jitted(state, batch, key, dgrids)
 
 
+def memory_frames(data: dict, idx) -> np.ndarray:
+    """The M-frame memory [len(idx), M, S, S, 3] uint8 of samples ``idx`` (zeros before an episode began)."""
+    hist = data["history"][idx]
+    frames = data["frame"][np.maximum(hist, 0)]
+    frames[hist < 0] = 0
+    return frames
+
+
 def batch_at(data: dict, step: int, batch: int, seed: int) -> dict:
     """The batch of ``step``: indices drawn from (seed, step) alone, so a resumed run sees the same data."""
     idx = np.random.default_rng([seed, step]).integers(0, len(data["scene"]), batch)
-    return {k: data[k][idx] for k in ("frames", "depth", "goal", "trajectory", "pose", "scene")}
+    return {"frames": memory_frames(data, idx)} | {
+        k: data[k][idx] for k in ("depth", "goal", "trajectory", "pose", "scene")}
 
 
 def _tree(state: PretrainState) -> dict:

@@ -27,15 +27,28 @@ def test_collection_shapes_and_labels(data_dir):
     data, grids = pretrain.load_dataset(data_dir)
     n, s, m = len(data["scene"]), CFG.image_size, CFG.memory_size
     assert n == 6
-    assert data["frames"].shape == (n, m, s, s, 3) and data["frames"].dtype == np.uint8
+    assert data["frame"].shape == (n, s, s, 3) and data["frame"].dtype == np.uint8 and data["frame"].max() > 0
     assert data["depth"].shape == (n, s, s, 1) and data["goal"].shape == (n, 3)
-    assert data["trajectory"].shape == (n, 24, 3) and data["frames"][:, -1].max() > 0
+    assert data["trajectory"].shape == (n, 24, 3)
+    # ticks 0, 1 of both envs' first episodes, then tick 0 of their second: each frame stored once
+    pad = [-1] * (m - 2)
+    expected = [pad + [-1, 0], pad + [-1, 1], pad + [0, 2], pad + [1, 3], pad + [-1, 4], pad + [-1, 5]]
+    np.testing.assert_array_equal(data["history"], expected)
+    memory = pretrain.memory_frames(data, np.array([2]))[0]
+    assert memory.shape == (m, s, s, 3) and not memory[:-2].any()
+    np.testing.assert_array_equal(memory[-2:], data["frame"][[0, 2]])
     assert list(grids["specs"]) == [SPEC] and grids["occupied"].shape == grids["clearance"].shape
     grid = expert.stack_grids([occupancy(load_scene(SPEC, 1)[0])] * n)
     plan = expert.plan_grid(grid, jnp.asarray(data["target"]))
     labels = jax.vmap(expert.act)(plan, jnp.asarray(data["pose"]))
     np.testing.assert_allclose(data["trajectory"], labels, atol=1e-5)
     assert not np.allclose(data["target"][0], data["target"][-1])  # the last tick is in the next episode
+
+
+def test_old_format_shards_are_refused(tmp_path):
+    np.savez(tmp_path / "shard_00000.npz", frames=np.zeros((1, 8, 4, 4, 3), np.uint8), scene=np.zeros(1, np.int32))
+    with pytest.raises(ValueError, match="old-format shard"):
+        pretrain.load_dataset(tmp_path)
 
 
 def test_actions_trajectory_round_trip():

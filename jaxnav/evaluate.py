@@ -1,5 +1,9 @@
 """Evaluation on fixed start/goal episodes: SR, SPL, collisions, and trajectory-bundle pictures.
 
+The named splits read their episodes from NavDP-format files shipped in ``jaxnav/episodes``
+(written once by ``write_split_episodes``), so they stay the same whatever becomes of the
+episode generator: at least 500 per split (8 x 63 seen, 4 x 125 unseen).
+
 Every (scene, episode) runs once per seed in a batch of envs without auto-reset; the seed
 changes the policy's sampling noise. The executed candidate follows NavDP's rule (highest
 critic, with the stop rule of NavDP's evaluation).
@@ -19,14 +23,32 @@ from tqdm.auto import tqdm
 from jaxnav import agent, reward, sampler
 from jaxnav.collect import policy_observation, summarize
 from jaxnav.config import PolicyConfig
-from jaxnav.envs import env_scenes
+from jaxnav.envs import env_scenes, load_scene
 from mjx_envs import task, wrappers
+from mjx_envs.scene import episodes as ep
 
 SEEN = tuple(f"cluttered-hard:{i}" for i in range(8))  # the training pool of `train.paper()`
 UNSEEN = tuple(f"cluttered-hard:{i}" for i in range(100, 104))
 HOME_SEEN = tuple(f"home:{i}" for i in range(8))  # the training pool of `train.paper_home()`
 HOME_UNSEEN = tuple(f"home:{i}" for i in range(100, 104))
-SPLITS = {"seen": SEEN, "unseen": UNSEEN, "home-seen": HOME_SEEN, "home-unseen": HOME_UNSEEN}
+SPLIT_SCENES = {"seen": SEEN, "unseen": UNSEEN, "home-seen": HOME_SEEN, "home-unseen": HOME_UNSEEN}
+SPLIT_EPISODES = {"seen": 63, "unseen": 125, "home-seen": 63, "home-unseen": 125}  # per scene
+EPISODES_DIR = Path(__file__).with_name("episodes")
+
+
+def episodes_file(spec: str) -> Path:
+    """The shipped start/goal file of a split scene, e.g. ``cluttered-hard_3_pointgoal_start_goal_pairs.npy``."""
+    return EPISODES_DIR / (spec.replace(":", "_") + ep.SUFFIX)
+
+
+def write_split_episodes(out_dir=EPISODES_DIR) -> list[Path]:
+    """Generates every split scene's episodes (the generator's first ``SPLIT_EPISODES``) as NavDP files."""
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    return [ep.write_pairs(Path(out_dir) / episodes_file(s).name, load_scene(s, SPLIT_EPISODES[name])[1])
+            for name, scenes in SPLIT_SCENES.items() for s in scenes]
+
+
+SPLITS = {name: tuple(f"{s}?episodes={episodes_file(s)}" for s in scenes) for name, scenes in SPLIT_SCENES.items()}
 
 
 @dataclass(frozen=True)
@@ -155,6 +177,10 @@ def markdown(summary: dict, title: str) -> str:
 def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, out_dir) -> dict:
     """Runs every seed, writes ``episodes.json``, ``summary.json`` and ``summary.md`` to ``out_dir``."""
     out_dir = Path(out_dir)
+    for spec in specs:
+        have = len(load_scene(spec, cfg.episodes_per_scene)[1])
+        if have < cfg.episodes_per_scene:
+            raise ValueError(f"scene {spec!r} has {have} episodes, fewer than the {cfg.episodes_per_scene} asked for")
     out_dir.mkdir(parents=True, exist_ok=True)
     records = []
     for seed in seeds:

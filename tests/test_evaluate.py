@@ -2,6 +2,7 @@
 import json
 
 import jax
+import numpy as np
 import pytest
 
 from jaxnav import evaluate
@@ -29,3 +30,27 @@ def test_cli_rejects_an_unreadable_policy(tmp_path):
     from experiments.evaluate import main
     with pytest.raises(SystemExit, match="cannot load policy"):
         main(["--policy", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path)])
+
+
+def test_named_splits_read_their_shipped_episode_files():
+    from jaxnav.envs import load_scene
+    from mjx_envs.scene import episodes as ep
+    for name, specs in evaluate.SPLITS.items():
+        total = 0
+        for spec in specs:
+            path = spec.partition("?episodes=")[2]
+            _, episodes = load_scene(spec, 1)
+            np.testing.assert_allclose(episodes.pairs(), ep.read_pairs(path), atol=1e-5)
+            straight = np.linalg.norm(episodes.goal - episodes.start[:, :2], axis=-1)
+            assert np.all(np.isfinite(episodes.geodesic)) and np.all(episodes.geodesic >= straight - 0.1)
+            total += len(episodes)
+        assert total >= 500, name
+
+
+def test_asking_for_more_episodes_than_a_scene_has_is_refused(tmp_path):
+    from mjx_envs.scene import episodes as ep
+    pairs = ep.write_pairs(tmp_path / "two.npy", np.asarray(
+        ep.read_pairs(evaluate.episodes_file("cluttered-hard:100"))[:2]))
+    cfg = evaluate.EvalConfig(episodes_per_scene=3, max_episode_time=1.0)
+    with pytest.raises(ValueError, match="has 2 episodes, fewer than the 3"):
+        evaluate.evaluate(None, tiny(), (f"cluttered-hard:100?episodes={pairs}",), [0], cfg, tmp_path)

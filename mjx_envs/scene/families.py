@@ -9,7 +9,7 @@ scenes stack; everything is deterministic in the seed.
 
 ``make_scene(spec)`` takes ``FAMILY:SEED``, ``usd:PATH`` or ``mesh:PATH``; options follow
 a ``?`` as ``key=value`` pairs joined by ``&``: ``episodes=FILE`` (NavDP pairs to use
-instead of sampling), ``seed=N`` (episode sampling of imported scenes), ``distance=MIN-MAX``
+instead of sampling; any spec), ``seed=N`` (episode sampling of imported scenes), ``distance=MIN-MAX``
 (start-goal distance range of sampled episodes, m; any spec, e.g. ``cluttered-hard:3?distance=3-6``:
 the same scene with other episodes), ``up=y|z`` (the file's up axis), for meshes ``scale=F``
 (metres per file unit, default 1) and for USD ``meters_per_unit=F`` (overrides the stage's).
@@ -306,8 +306,16 @@ def generate(family: str, seed: int, n_episodes: int = 100, grid: GridConfig = G
     return scene, ep.sample(occupancy(scene, grid), rng, n_episodes, *(distance or cfg.distance))
 
 
+def _family_scene(family: str, seed: int, n_episodes: int, grid: GridConfig, opts: dict, spec: str):
+    if "episodes" not in opts:
+        return generate(family, seed, n_episodes, grid, distance=_distance(spec, opts))
+    pairs = ep.read_pairs(opts["episodes"])
+    scene, _ = generate(family, seed, 1, grid)
+    return scene, ep.from_pairs(pairs, occupancy(scene, grid))
+
+
 _OPTIONS = {"usd": {"episodes", "seed", "up", "meters_per_unit", "distance"},
-            "mesh": {"episodes", "seed", "up", "scale", "distance"}, "family": {"distance"}}
+            "mesh": {"episodes", "seed", "up", "scale", "distance"}, "family": {"distance", "episodes"}}
 
 
 def _distance(spec: str, opts: dict[str, str]) -> tuple[float, float] | None:
@@ -368,5 +376,5 @@ def make_scene(spec: str, n_episodes: int = 100, sizes=None, grid: GridConfig = 
             seed = int(number)
         except ValueError:
             raise ValueError(f"scene spec {spec!r}: seed {number!r} is not an integer") from None
-        scene, eps = generate(kind, seed, n_episodes, grid, distance=_distance(spec, opts))
+        scene, eps = _family_scene(kind, seed, n_episodes, grid, opts, spec)
     return (scene if sizes is None else pad_scene(scene, sizes)), eps

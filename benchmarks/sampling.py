@@ -100,12 +100,13 @@ def peak_memory_gib() -> float | None:
     return None if peak is None else peak / 2**30
 
 
-def bench_jax(cfg, params_by_precision, b, g, reps):
+def bench_jax(cfg, params_by_precision, b, g, reps, unroll=1):
     obs, noise = make_inputs(cfg, b, g)
     rows = {}
     for precision, params in params_by_precision.items():
         def run():
-            return sampler.sample(params, cfg, obs, noise, precision=precision).trajectories.block_until_ready()
+            return sampler.sample(params, cfg, obs, noise, precision=precision,
+                                  unroll=unroll).trajectories.block_until_ready()
         t0 = time.perf_counter()
         run()
         compile_s = time.perf_counter() - t0
@@ -200,6 +201,7 @@ def main(argv=None):
     ap.add_argument("--precisions", default=None, help="default: float32,tf32,bf16 on GPU, float32 on CPU")
     ap.add_argument("--write", action="store_true", help="append the table to benchmarks/RESULTS.md")
     ap.add_argument("--breakdown", action="store_true", help="time the sampler's parts instead (JAX only)")
+    ap.add_argument("--unroll", type=int, default=1, help="reverse steps per iteration of the compiled chain loop")
     args = ap.parse_args(argv)
 
     cfg, g = policy_preset(args.preset), args.samples
@@ -215,14 +217,14 @@ def main(argv=None):
     rate = matmul_rate() if on_gpu else None
     torch_ref = torch_reference(cfg) if torch_batches else None
 
-    lines = [f"### Sampling, preset `{args.preset}`, G={g}, K={cfg.diffusion_steps} on {dev.device_kind} "
-             f"({time.strftime('%Y-%m-%d')})", ""]
+    lines = [f"### Sampling, preset `{args.preset}`, G={g}, K={cfg.diffusion_steps}, unroll {args.unroll} on "
+             f"{dev.device_kind} ({time.strftime('%Y-%m-%d')})", ""]
     if rate:
         lines.append(f"Measured bf16 matmul rate (8192^3, jnp): {rate / 1e12:.0f} TFLOP/s.")
     lines += ["", "| B | impl | mode | ms / call | traj/s | % bf16 peak | peak GiB |", "|---|---|---|---|---|---|---|"]
     speedups = []
     for b in batches:
-        jax_times, jax_mem = bench_jax(cfg, by_precision, b, g, args.reps)
+        jax_times, jax_mem = bench_jax(cfg, by_precision, b, g, args.reps, args.unroll)
         flops = navdp_flops(cfg, b, g)
         for mode, sec in jax_times.items():
             util = None if rate is None else 100 * flops / sec / rate

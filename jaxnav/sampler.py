@@ -117,11 +117,12 @@ def _per_candidate(fn, x, *shared):
 
 
 def denoise(params, cfg: PolicyConfig, memory, goal_embed, noise: Noise, precision: str = "float32",
-            std_floor: float = 0.1):
+            std_floor: float = 0.1, unroll: int = 1):
     """Run the reverse chain for every candidate -> (final actions [B, G, T, A], Chain, static kv).
 
     The chain's log-probabilities come from the noise itself: x[i+1] - mean = std_t z (0 at t = 0),
-    scored under a Gaussian whose std is floored at ``std_floor``.
+    scored under a Gaussian whose std is floored at ``std_floor``. ``unroll`` reverse steps
+    go into each iteration of the compiled loop (``lax.scan``'s; K = one loop-free program).
     """
     model, sched = _model(cfg, precision), diffusion.make_schedule(cfg.diffusion_steps)
     static = _apply(model, params, NavDP.static_cond_kv, goal_embed, memory)
@@ -137,7 +138,8 @@ def denoise(params, cfg: PolicyConfig, memory, goal_embed, noise: Noise, precisi
         return x_next, (x, eps, logp)
 
     timesteps = jnp.asarray(sched.timesteps)
-    final, (xs, eps, logp) = jax.lax.scan(reverse_step, noise.init.astype(jnp.float32), (timesteps, noise.steps))
+    final, (xs, eps, logp) = jax.lax.scan(reverse_step, noise.init.astype(jnp.float32), (timesteps, noise.steps),
+                                          unroll=unroll)
     chain = Chain(x=jnp.moveaxis(jnp.concatenate([xs, final[None]], axis=0), 0, 2), eps=jnp.moveaxis(eps, 0, 2),
                   log_prob=jnp.moveaxis(logp, 0, -1))
     return final, chain, static
@@ -166,13 +168,13 @@ def _pick_values(critic, actions, task: str):
     return jnp.where(length < NOGOAL_SHORT_M, critic - NOGOAL_PENALTY, critic)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "task", "precision", "std_floor"))
+@functools.partial(jax.jit, static_argnames=("cfg", "task", "precision", "std_floor", "unroll"))
 def sample(params, cfg: PolicyConfig, obs: Observation, noise: Noise, task: str = "pointgoal",
-           precision: str = "float32", std_floor: float = 0.1) -> Samples:
+           precision: str = "float32", std_floor: float = 0.1, unroll: int = 1) -> Samples:
     """Sample G = noise.init.shape[1] candidates for each of B observations (one compiled program)."""
     with _precision(precision):
         memory, goal = encode(params, cfg, obs, task, precision)
-        actions, chain, static = denoise(params, cfg, memory, goal, noise, precision, std_floor)
+        actions, chain, static = denoise(params, cfg, memory, goal, noise, precision, std_floor, unroll)
         critic = _pick_values(score(params, cfg, actions, static, precision), actions, task)
     return Samples(actions=actions, trajectories=to_trajectories(actions, task), critic=critic,
                    best=jnp.argmax(critic, axis=-1), chain=chain, memory=memory.astype(jnp.float32),

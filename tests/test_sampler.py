@@ -63,6 +63,13 @@ def test_explicit_noise_replays_and_keys_differ(setup):
     assert not np.allclose(other.trajectories, out.trajectories)
 
 
+def test_unrolled_chain_gives_the_same_samples(setup):
+    params, obs, noise, out = setup
+    unrolled = sampler.sample(params, CFG, obs, noise, unroll=CFG.diffusion_steps)
+    np.testing.assert_allclose(unrolled.chain.x, out.chain.x, atol=1e-5)
+    np.testing.assert_allclose(unrolled.critic, out.critic, atol=1e-5)
+
+
 def test_best_is_argmax_critic(setup):
     out = setup[3]
     np.testing.assert_array_equal(out.best, np.argmax(out.critic, axis=-1))

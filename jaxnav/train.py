@@ -201,11 +201,18 @@ class Trainer:
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record
 
-    def run(self) -> list[dict]:
-        out = []
+    def run(self, deadline: float | None = None) -> list[dict]:
+        """The remaining iterations; with ``deadline`` (``time.monotonic()`` seconds) none starts
+        unless the longest one so far would still end before it (resume continues)."""
+        out, longest = [], 0.0
         for it in tqdm(range(self.start, self.cfg.iterations), desc="GRPO iterations",
                        initial=self.start, total=self.cfg.iterations):
+            if deadline is not None and time.monotonic() + longest > deadline:
+                tqdm.write(f"stopping before iteration {it}: too little time left (resume continues)")
+                return out
+            t0 = time.monotonic()
             out.append(self.iteration(it))
+            longest = max(longest, time.monotonic() - t0)
         shutil.rmtree(self.run_dir / "buffer", ignore_errors=True)
         return out
 
@@ -282,14 +289,16 @@ def trainable_count(cfg: TrainConfig) -> int:
     return freeze.count_trainable(shapes, freeze.trainable_mask(shapes, cfg.grpo.freeze))
 
 
-def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = False) -> list[dict]:
-    """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run."""
+def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = False,
+          deadline: float | None = None) -> list[dict]:
+    """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run
+    (with ``deadline``, see `Trainer.run`)."""
     pcfg, params, source = initial_policy(cfg, policy)
     trainer = Trainer(cfg, run_dir, params, pcfg, source)
     try:
         if resume and not trainer.resume():
             tqdm.write(f"nothing to resume in {run_dir}: starting fresh")
-        return trainer.run()
+        return trainer.run(deadline)
     finally:
         trainer.close()
 

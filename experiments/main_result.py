@@ -1,0 +1,49 @@
+"""The main result (pretrained vs GRPO-FT5, seen/unseen, cluttered-hard and home, 3 seeds) as resumable jobs.
+
+    python -m experiments.main_result run --max-minutes 9        # the next pending jobs, then stop
+    python -m experiments.main_result status                      # which jobs are done
+    python -m experiments.main_result table --write               # the table into experiments/RESULTS.md
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from jaxnav import main_result, pretrained
+
+ROOT = Path(__file__).resolve().parent
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("command", choices=["run", "status", "table"])
+    ap.add_argument("--policy", help="pretrained policy (default: the shipped navdp_small)")
+    ap.add_argument("--results", default=str(ROOT / "results"), help="per-episode JSON (kept in the repo)")
+    ap.add_argument("--runs", default="runs/main", help="GRPO run directories (checkpoints; not kept)")
+    ap.add_argument("--max-minutes", type=float, help="run: start no job after this, stop GRPO between iterations")
+    ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    protocol = main_result.Protocol(policy=args.policy or str(pretrained.path("navdp_small")))
+    if args.command == "run":
+        deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
+        finished = main_result.run_pending(protocol, args.results, args.runs, deadline)
+        print(f"{len(finished)} job(s) completed this call")
+    if args.command in ("run", "status"):
+        for job in main_result.jobs(protocol):
+            print(f"[{'x' if main_result.done(protocol, job, args.results, args.runs) else ' '}] {job}")
+    if args.command == "table":
+        text = main_result.table(protocol, args.results)
+        print(text)
+        if args.write:
+            main_result.write_table(ROOT / "RESULTS.md", text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,158 @@
+"""The paper's main result at our scale (issue 5) as resumable jobs.
+
+Pretrained vs GRPO-FT5 on the seen (training pool) and unseen (held-out) splits of the
+``cluttered-hard`` and ``home`` families, three seeds. The jobs run in a fixed order: every
+pretrained evaluation, then per (family, seed) the GRPO run and its evaluations. An
+evaluation is done once its ``summary.json`` exists (written after ``episodes.json``), a
+GRPO run once its last iteration is in ``metrics.jsonl``; a killed job is redone
+(evaluation) or resumed (training), so the protocol spans as many time-limited device
+calls as it needs. `table` recomputes every figure from the per-episode JSON.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from jaxnav import evaluate, train
+from jaxnav.collect import summarize
+
+SEEDS = (1234, 42, 10)
+FAMILIES = {"cluttered-hard": ("paper", ("seen", "unseen")), "home": ("paper-home", ("home-seen", "home-unseen"))}
+POLICIES = ("pretrained", "grpo-ft5")
+METRICS = ("success_rate", "spl", "collisions_per_episode")
+TABLE_BEGIN, TABLE_END = "<!-- main-result table: begin -->", "<!-- main-result table: end -->"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    policy: str  # the pretrained policy: converted dir, checkpoint or ``random:PRESET:SEED``
+    families: dict = field(default_factory=lambda: dict(FAMILIES))  # family -> (train preset, split names)
+    seeds: tuple[int, ...] = SEEDS
+    split_specs: dict = field(default_factory=lambda: dict(evaluate.SPLITS))  # split -> scene specs
+    episodes: dict = field(default_factory=lambda: dict(evaluate.SPLIT_EPISODES))  # split -> episodes per scene
+    max_episode_time: float = 120.0
+    train_overrides: dict = field(default_factory=dict)  # `train.replace_nested` overrides of every preset
+
+    def train_config(self, family: str, seed: int) -> train.TrainConfig:
+        preset = train.TRAIN_PRESETS[self.families[family][0]]()
+        return train.replace_nested(preset, **{"seed": seed, **self.train_overrides})
+
+    def eval_config(self, split: str) -> evaluate.EvalConfig:
+        return dataclasses.replace(evaluate.EvalConfig(), episodes_per_scene=self.episodes[split],
+                                   max_episode_time=self.max_episode_time, pictures=0)
+
+
+@dataclass(frozen=True)
+class Job:
+    kind: str  # "eval" or "train"
+    family: str
+    seed: int
+    policy: str = "pretrained"  # evaluations: one of POLICIES
+    split: str = ""
+
+    def __str__(self) -> str:
+        if self.kind == "train":
+            return f"train GRPO-FT5 {self.family} seed {self.seed}"
+        return f"evaluate {self.policy} on {self.family}/{self.split} seed {self.seed}"
+
+
+def jobs(p: Protocol) -> list[Job]:
+    """Every job of the protocol, in the order they run."""
+    out = [Job("eval", f, s, "pretrained", split) for f, (_, splits) in p.families.items()
+           for split in splits for s in p.seeds]
+    for f, (_, splits) in p.families.items():
+        for s in p.seeds:
+            out += [Job("train", f, s)] + [Job("eval", f, s, "grpo-ft5", split) for split in splits]
+    return out
+
+
+def run_dir(runs: Path, family: str, seed: int) -> Path:
+    return Path(runs) / f"{family}-{seed}"
+
+
+def eval_dir(results: Path, job: Job) -> Path:
+    return Path(results) / job.policy / job.family / job.split / f"seed{job.seed}"
+
+
+def done(p: Protocol, job: Job, results: Path, runs: Path) -> bool:
+    if job.kind == "eval":
+        return (eval_dir(results, job) / "summary.json").exists()
+    metrics = run_dir(runs, job.family, job.seed) / "metrics.jsonl"
+    last = p.train_config(job.family, job.seed).iterations - 1
+    return metrics.exists() and any(json.loads(l).get("iteration") == last for l in metrics.read_text().splitlines())
+
+
+def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | None = None) -> None:
+    rdir = run_dir(runs, job.family, job.seed)
+    if job.kind == "train":
+        train.train(p.train_config(job.family, job.seed), rdir, policy=p.policy, resume=True, deadline=deadline)
+        return
+    pcfg, params = train._base_policy(p.policy if job.policy == "pretrained" else str(rdir))
+    evaluate.evaluate(params, pcfg, p.split_specs[job.split], [job.seed], p.eval_config(job.split),
+                      eval_dir(results, job))
+
+
+def run_pending(p: Protocol, results, runs, deadline: float | None = None) -> list[Job]:
+    """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``); returns
+    the jobs completed. A GRPO run stopped by the deadline ends the call (its evaluations need it)."""
+    completed = []
+    for job in jobs(p):
+        if done(p, job, results, runs):
+            continue
+        if deadline is not None and time.monotonic() > deadline:
+            break
+        print(f"-- {job}", flush=True)
+        run_job(p, job, Path(results), Path(runs), deadline)
+        if not done(p, job, results, runs):
+            break
+        completed.append(job)
+    return completed
+
+
+def seed_means(results, policy: str, family: str, split: str, seed: int) -> dict | None:
+    """SR, SPL, collisions of one evaluation, from its per-episode records (None if not run)."""
+    path = eval_dir(Path(results), Job("eval", family, seed, policy, split)) / "episodes.json"
+    if not (path.parent / "summary.json").exists():
+        return None
+    return summarize(json.loads(path.read_text()))
+
+
+def table(p: Protocol, results) -> str:
+    """Markdown: mean +- std over the seeds run, per family, split and policy; gains of GRPO-FT5."""
+    lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode |",
+             "|---|---|---|---|---|---|---|---|"]
+    gains = []
+    for family, (_, splits) in p.families.items():
+        for split in splits:
+            means = {}
+            for policy in POLICIES:
+                runs = [m for s in p.seeds if (m := seed_means(results, policy, family, split, s)) is not None]
+                if not runs:
+                    lines.append(f"| {family} | {split} | {policy} | 0 | - | not run | | |")
+                    continue
+                means[policy] = {m: np.mean([r[m] for r in runs]) for m in METRICS}
+                cells = [f"{np.mean([r[m] for r in runs]):.3f} +- {np.std([r[m] for r in runs]):.3f}" for m in METRICS]
+                lines.append(f"| {family} | {split} | {policy} | {len(runs)} | {runs[0]['episodes']} | " + " | ".join(cells) + " |")
+            if len(means) == 2:
+                d = {m: means["grpo-ft5"][m] - means["pretrained"][m] for m in METRICS}
+                gains.append(f"- {family} / {split}: SR {100 * d['success_rate']:+.1f} points, SPL "
+                             f"{100 * d['spl']:+.1f} points, collisions / episode {d['collisions_per_episode']:+.2f}")
+    return "\n".join(lines + ([""] + ["GRPO-FT5 minus pretrained, means over the seeds run:"] + gains if gains else [])) + "\n"
+
+
+def write_table(path, text: str) -> None:
+    """Puts ``text`` between the table markers of ``path`` (appended with markers if absent)."""
+    path = Path(path)
+    doc = path.read_text() if path.exists() else ""
+    block = f"{TABLE_BEGIN}\n{text}{TABLE_END}"
+    if TABLE_BEGIN in doc and TABLE_END in doc:
+        head, _, rest = doc.partition(TABLE_BEGIN)
+        doc = head + block + rest.partition(TABLE_END)[2]
+    else:
+        doc = doc.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(doc)

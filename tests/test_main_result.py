@@ -1,0 +1,62 @@
+"""The main-result protocol's jobs, resumption and table, on a tiny protocol (CPU-sized)."""
+import json
+import time
+
+import pytest
+
+from jaxnav import main_result
+
+TINY = main_result.Protocol(
+    policy="random:tiny:0", families={"cluttered-easy": ("tiny", ("a", "b"))}, seeds=(7,),
+    split_specs={"a": ("cluttered-easy:0",), "b": ("cluttered-easy:1",)}, episodes={"a": 2, "b": 2},
+    max_episode_time=1.0, train_overrides={"iterations": 1})
+
+
+def test_job_order_and_count():
+    names = [str(j) for j in main_result.jobs(main_result.Protocol(policy="p"))]
+    assert len(names) == 2 * 2 * 3 + 2 * 3 * 3  # pretrained evals; per (family, seed) a run and two evals
+    assert names[0] == "evaluate pretrained on cluttered-hard/seen seed 1234"
+    assert names[12:15] == ["train GRPO-FT5 cluttered-hard seed 1234", "evaluate grpo-ft5 on cluttered-hard/seen seed 1234",
+                            "evaluate grpo-ft5 on cluttered-hard/unseen seed 1234"]
+
+
+def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    assert main_result.run_pending(TINY, results, runs, deadline=time.monotonic() - 1) == []  # no time: nothing
+    done = main_result.run_pending(TINY, results, runs)
+    assert [j.kind for j in done] == ["eval", "eval", "train", "eval", "eval"]
+    assert main_result.run_pending(TINY, results, runs) == []  # all done: nothing runs again
+    records = json.loads((main_result.eval_dir(results, done[-1]) / "episodes.json").read_text())
+    assert len(records) == 2 and {r["seed"] for r in records} == {7}
+    text = main_result.table(TINY, results)
+    assert text.count("| cluttered-easy |") == 4 and "not run" not in text
+    assert "cluttered-easy / a: SR" in text and "cluttered-easy / b: SR" in text
+    doc = tmp_path / "RESULTS.md"
+    doc.write_text("# Results\n\nintro\n")
+    main_result.write_table(doc, text)
+    main_result.write_table(doc, text)  # replaced, not appended twice
+    assert doc.read_text().count(main_result.TABLE_BEGIN) == 1 and doc.read_text().startswith("# Results\n\nintro")
+
+
+def test_table_marks_what_has_not_run(tmp_path):
+    text = main_result.table(TINY, tmp_path)
+    assert text.count("not run") == 4 and "minus pretrained" not in text
+
+
+def test_stopped_training_resumes_and_counts_as_not_done(tmp_path):
+    protocol = main_result.Protocol(**{**TINY.__dict__, "train_overrides": {"iterations": 2}})
+    job = main_result.Job("train", "cluttered-easy", 7)
+    runs = tmp_path / "runs"
+    main_result.run_job(protocol, job, tmp_path, runs, deadline=time.monotonic() + 1.0)  # one iteration, then stops
+    assert not main_result.done(protocol, job, tmp_path, runs)
+    main_result.run_job(protocol, job, tmp_path, runs)
+    assert main_result.done(protocol, job, tmp_path, runs)
+    lines = (main_result.run_dir(runs, "cluttered-easy", 7) / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(l)["iteration"] for l in lines] == [0, 1]
+
+
+def test_cli_status_lists_every_job(capsys, tmp_path):
+    from experiments.main_result import main
+    assert main(["status", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "runs")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("[ ]") == 30

@@ -147,6 +147,7 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
         pick = lambda f, o: jnp.where(jnp.reshape(done, done.shape + (1,) * (f.ndim - 1)), f, o)
         return jax.tree.map(pick, fresh, states), jax.tree.map(pick, fresh_plans, plans)
 
+    t0 = time.perf_counter()
     states, plans = start(None, None)
     records, samples, shards, restarts = [], 0, 0, 0
     history = _FrameHistory(n_envs, memory)
@@ -166,7 +167,8 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
             history.restart(done)
             states, plans = start(states, jnp.asarray(done))
     info = {"samples": samples, "shards": shards, "restarts": restarts, "specs": list(specs), "n_envs": n_envs,
-            "ticks": ticks, "image_size": image_size, "memory": memory, "seed": seed}
+            "ticks": ticks, "image_size": image_size, "memory": memory, "seed": seed,
+            "seconds": round(time.perf_counter() - t0, 1), "device": jax.devices()[0].device_kind}
     (out_dir / "collect.json").write_text(json.dumps(info, indent=1))
     return info
 
@@ -401,9 +403,13 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
         state = PretrainState(jnp.int32(tree["step"]), tree["params"], tree["opt_state"])
     start = int(state.step)
     log.truncate(lambda r: r.get("step", 0) <= start)
+    earlier = log.read()
+    elapsed0 = earlier[-1].get("elapsed_s", 0.0) if earlier else 0.0  # wall time of earlier calls
+
     (run_dir / "run.json").write_text(json.dumps(
         {"pretrain": to_dict(pcfg), "policy_config": to_dict(cfg), "data_dir": str(data_dir),
-         "samples": int(len(data["scene"]))}, indent=1))
+         "samples": int(len(data["scene"])), "device": jax.devices()[0].device_kind, "jax": jax.__version__},
+        indent=1))
     step = make_train_step(cfg, pcfg, grids)
     deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
     t0 = time.perf_counter()
@@ -413,7 +419,8 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
             tqdm.write(f"first step (compilation included): {time.perf_counter() - t0:.1f} s")
         last = i + 1 == pcfg.steps or (deadline is not None and time.monotonic() > deadline)
         if (i + 1) % pcfg.log_every == 0 or last:
-            log.write({"step": i + 1} | {k: float(v) for k, v in jax.device_get(metrics).items()}, i + 1)
+            log.write({"step": i + 1, "elapsed_s": round(elapsed0 + time.perf_counter() - t0, 1)}
+                      | {k: float(v) for k, v in jax.device_get(metrics).items()}, i + 1)
         if (i + 1) % pcfg.ckpt_every == 0 or last:
             ckpt.save(i + 1, _tree(state), {"step": i + 1, "policy_config": to_dict(cfg)})
             plot_metrics(log.read(), PLOT_KEYS, run_dir / "loss.png", x="step")
@@ -441,4 +448,18 @@ def export_policy(run_dir, out_dir, overwrite: bool = False) -> dict:
         raise FileNotFoundError(f"{run_dir} has no pretraining checkpoint")
     step, tree, _ = restored
     save_converted(out_dir, cfg, jax.device_get(tree["params"]), overwrite=overwrite)
+    facts = training_facts(run_dir, run, int(step))
+    (Path(out_dir) / "training.json").write_text(json.dumps(facts, indent=1))
     return {"step": int(step), "out": str(out_dir)}
+
+
+def training_facts(run_dir, run: dict, step: int) -> dict:
+    """What a model card states: data, config, steps, wall times, device, first/last losses."""
+    path = Path(run_dir) / "metrics.jsonl"
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    window = lambda rs: {k: float(np.mean([r[k] for r in rs])) for k in PLOT_KEYS if rs and k in rs[0]}
+    collect_info = Path(run["data_dir"]) / "collect.json"
+    return {"step": step, "pretrain": run["pretrain"], "samples": run["samples"], "device": run.get("device"),
+            "jax": run.get("jax"), "train_seconds": records[-1].get("elapsed_s") if records else None,
+            "loss_first": window(records[:4]), "loss_last": window(records[-4:]),
+            "collection": json.loads(collect_info.read_text()) if collect_info.exists() else None}

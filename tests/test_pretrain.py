@@ -1,4 +1,6 @@
 """Imitation pretraining: expert collection on disk, action/trajectory inverse, losses, train step, resume."""
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,8 +105,10 @@ def test_pretrain_resume(data_dir, params, tmp_path):
     first = pretrain.pretrain(CFG, pcfg, data_dir, tmp_path, params=params)
     resumed = pretrain.pretrain(CFG, pcfg.replace(steps=3), data_dir, tmp_path, resume=True, params=params)
     assert int(first.step) == 2 and int(resumed.step) == 3
-    steps = [r["step"] for r in pretrain.MetricsLog(tmp_path, tensorboard=False).read()]
-    assert steps == [1, 2, 3]
+    records = pretrain.MetricsLog(tmp_path, tensorboard=False).read()
+    assert [r["step"] for r in records] == [1, 2, 3]
+    elapsed = [r["elapsed_s"] for r in records]
+    assert elapsed == sorted(elapsed) and elapsed[2] >= elapsed[1]  # wall time adds up across the resumed call
     assert (tmp_path / "loss.png").exists()
 
 
@@ -118,4 +122,7 @@ def test_time_limit_stops_with_a_checkpoint_and_export_loads(data_dir, params, t
     assert info["step"] == 1
     cfg, loaded = load_policy(tmp_path / "policy")
     assert cfg == CFG
+    facts = json.loads((tmp_path / "policy" / "training.json").read_text())
+    assert facts["step"] == 1 and facts["samples"] == 6 and facts["collection"]["samples"] == 6
+    assert facts["train_seconds"] > 0 and facts["device"] and set(facts["loss_last"]) >= {"loss", "eps_loss"}
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b)), loaded, state.params)

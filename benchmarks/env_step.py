@@ -21,7 +21,7 @@ from mjx_envs import mpc
 from mjx_envs.scene.core import stack_scenes
 from mjx_envs.scene.episodes import stack_episodes
 from mjx_envs.scene.families import make_scene
-from mjx_envs.task import PointGoal
+from mjx_envs.task import PointGoal, PointGoalConfig
 from mjx_envs.wrappers import AutoResetWrapper, VmapWrapper
 
 AHEAD = jnp.stack([jnp.linspace(0.2, 4.8, 24), jnp.zeros(24), jnp.zeros(24)], -1)
@@ -43,9 +43,10 @@ def _rate(fn, state, ticks: int) -> float:
     return ticks / (time.perf_counter() - start)
 
 
-def bench(family: str, batch: int, ticks: int) -> dict:
+def bench(family: str, batch: int, ticks: int, mpc_unroll: bool = False) -> dict:
     scenes, pools = _batch(family, batch)
-    env = PointGoal(jax.tree.map(lambda x: np.asarray(x[0]), scenes))
+    cfg = PointGoalConfig(mpc=mpc.MPCConfig(unroll=mpc_unroll))
+    env = PointGoal(jax.tree.map(lambda x: np.asarray(x[0]), scenes), cfg)
     venv = VmapWrapper(AutoResetWrapper(env))
     states = jax.jit(venv.reset)(jax.random.split(jax.random.PRNGKey(0), batch), scenes, pools)
     traj = jnp.broadcast_to(AHEAD, (batch, *AHEAD.shape))
@@ -73,14 +74,16 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=[16, 64, 256])
     ap.add_argument("--ticks", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="batch 16 only, 5 timed ticks")
+    ap.add_argument("--mpc-unroll", action="store_true", help="MPC loops unrolled (MPCConfig.unroll)")
     args = ap.parse_args(argv)
     batches, ticks = ([16], 5) if args.quick else (args.batches, args.ticks)
     dev = jax.devices()[0]
-    print(f"device: {dev.platform} {dev.device_kind}   family: {args.family}   jax {jax.__version__}")
+    print(f"device: {dev.platform} {dev.device_kind}   family: {args.family}   jax {jax.__version__}   "
+          f"MPC unrolled: {args.mpc_unroll}")
     print(f"{'batch':>6} {'ticks/s':>9} {'env steps/s':>12} {'phys+mpc ticks/s':>17} {'camera ticks/s':>15} "
           f"{'mpc ticks/s':>12} {'physics ticks/s':>16} {'compile s':>10}")
     for b in batches:
-        r = bench(args.family, b, ticks)
+        r = bench(args.family, b, ticks, args.mpc_unroll)
         print(f"{b:>6} {r['full']:>9.2f} {r['full'] * b:>12.1f} {r['physics+mpc']:>17.2f} {r['camera']:>15.2f} "
               f"{r['mpc']:>12.2f} {r['physics']:>16.2f} {r['compile_s']:>10.1f}", flush=True)
 

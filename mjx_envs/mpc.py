@@ -33,6 +33,7 @@ class MPCConfig:
     w_max: float = 0.5
     gn_iters: int = 3
     qp_iters: int = 4
+    unroll: bool = False  # unroll the Gauss-Newton and QP loops (no device loops: fewer syncs on a GPU)
 
     @property
     def lower(self) -> jax.Array:
@@ -58,7 +59,7 @@ def _residual(cfg: MPCConfig, x0, ref, u_flat):
     return jnp.concatenate([err.ravel(), (u * jnp.sqrt(jnp.asarray(cfg.r))).ravel()])
 
 
-def _box_qp(h, g, lo, hi, iters: int):
+def _box_qp(h, g, lo, hi, iters: int, unroll: bool = False):
     """Approximately minimises 0.5 d'Hd + g'd over lo <= d <= hi (projected Newton)."""
     n = g.shape[0]
     quad = lambda d: 0.5 * d @ h @ d + g @ d
@@ -73,7 +74,7 @@ def _box_qp(h, g, lo, hi, iters: int):
         cands = jnp.stack([jnp.clip(d + a * (target - d), lo, hi) for a in _ALPHAS] + [d])
         return cands[jnp.argmin(jax.vmap(quad)(cands))], None
 
-    return jax.lax.scan(body, jnp.clip(jnp.zeros(n), lo, hi), None, length=iters)[0]
+    return jax.lax.scan(body, jnp.clip(jnp.zeros(n), lo, hi), None, length=iters, unroll=unroll)[0]
 
 
 def _gauss_newton(cfg: MPCConfig, x0, ref, u0):
@@ -83,11 +84,11 @@ def _gauss_newton(cfg: MPCConfig, x0, ref, u0):
 
     def step(u, _):
         r, jac = res(u), jax.jacfwd(res)(u)
-        d = _box_qp(jac.T @ jac + 1e-6 * jnp.eye(u.shape[0]), jac.T @ r, lo - u, hi - u, cfg.qp_iters)
+        d = _box_qp(jac.T @ jac + 1e-6 * jnp.eye(u.shape[0]), jac.T @ r, lo - u, hi - u, cfg.qp_iters, cfg.unroll)
         cands = jnp.stack([u + a * d for a in _ALPHAS] + [u])
         return cands[jnp.argmin(jax.vmap(cost)(cands))], None
 
-    u = jax.lax.scan(step, jnp.clip(u0.ravel(), lo, hi), None, length=cfg.gn_iters)[0]
+    u = jax.lax.scan(step, jnp.clip(u0.ravel(), lo, hi), None, length=cfg.gn_iters, unroll=cfg.unroll)[0]
     return u.reshape(cfg.horizon, 2), cost(u)
 
 

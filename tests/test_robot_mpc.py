@@ -1,4 +1,5 @@
 """MJCF export, MJX physics of the base and the tracking MPC."""
+import dataclasses
 import functools
 
 import jax
@@ -123,6 +124,15 @@ def test_mpc_tracks_arc():
     np.testing.assert_allclose(x[-1, :2], arc()[-1, :2], atol=0.05)
     assert u[:, 0].min() >= 0 and u[:, 0].max() <= 0.5 + 1e-6 and np.abs(u[:, 1]).max() <= 0.5 + 1e-6
     assert u[10:30, 0].mean() > 0.45  # cruises near v_max
+
+
+def test_unrolled_mpc_solves_the_same():
+    cfg = mpc.MPCConfig()
+    path = mpc.trajectory_to_path(jnp.asarray(arc()[:, :2]), jnp.zeros(3))
+    pose, u0 = jnp.array([0.1, -0.05, 0.2]), jnp.zeros((cfg.horizon, 2))
+    rolled = mpc.control(cfg, path, pose, u0)
+    unrolled = mpc.control(dataclasses.replace(cfg, unroll=True), path, pose, u0)
+    np.testing.assert_allclose(unrolled, rolled, atol=1e-5)
 
 
 def test_mpc_turns_toward_side_point():

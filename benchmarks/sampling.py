@@ -132,8 +132,8 @@ def fast_mode_error(cfg, params_by_precision, b, g):
 
 def breakdown(cfg, params, b, g, precision, reps):
     """Milliseconds of the sampler's parts, each its own program: encoders, per-layer cross
-    keys/values, the K-step chain, and the critic pass (their sum exceeds ``sample`` by the
-    extra launches and transfers)."""
+    keys/values, the K-step chain (which computes the cross keys/values again), and the critic
+    pass; the parts' sum exceeds ``sample`` by that and by the extra launches."""
     obs, noise = make_inputs(cfg, b, g)
     with sampler._precision(precision):
         encode = jax.jit(lambda p, o: sampler.encode(p, cfg, o, "pointgoal", precision))
@@ -146,7 +146,7 @@ def breakdown(cfg, params, b, g, precision, reps):
         critic = jax.jit(lambda p, a, kv: sampler.score(p, cfg, a, kv, precision))
         parts = {"encoders": lambda: encode(params, obs),
                  "cross k/v": lambda: static(params, memory, goal),
-                 f"chain ({cfg.diffusion_steps} steps)": lambda: chain(params, memory, goal, noise),
+                 f"chain ({cfg.diffusion_steps} steps, with cross k/v)": lambda: chain(params, memory, goal, noise),
                  "critic": lambda: critic(params, actions, kv)}
         return {name: 1e3 * median_time(lambda: jax.block_until_ready(fn()), reps) for name, fn in parts.items()}
 

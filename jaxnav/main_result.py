@@ -79,12 +79,22 @@ def eval_dir(results: Path, job: Job) -> Path:
     return Path(results) / job.policy / job.family / job.split / f"seed{job.seed}"
 
 
+def _json_lines(path: Path) -> list[dict]:
+    """The complete JSON lines of ``path`` (a line cut short by a killed write is skipped)."""
+    out = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
 def done(p: Protocol, job: Job, results: Path, runs: Path) -> bool:
     if job.kind == "eval":
         return (eval_dir(results, job) / "summary.json").exists()
-    metrics = run_dir(runs, job.family, job.seed) / "metrics.jsonl"
     last = p.train_config(job.family, job.seed).iterations - 1
-    return metrics.exists() and any(json.loads(l).get("iteration") == last for l in metrics.read_text().splitlines())
+    return any(r.get("iteration") == last for r in _json_lines(run_dir(runs, job.family, job.seed) / "metrics.jsonl"))
 
 
 def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | None = None) -> None:
@@ -99,15 +109,25 @@ def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | 
 
 def run_pending(p: Protocol, results, runs, deadline: float | None = None) -> list[Job]:
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``); returns
-    the jobs completed. A GRPO run stopped by the deadline ends the call (its evaluations need it)."""
+    the jobs completed. An evaluation starts only if the longest one logged so far
+    (``results/jobs.jsonl``) would end in time; a GRPO run stops between iterations and ends
+    the call when it does (its evaluations need it)."""
+    log = Path(results) / "jobs.jsonl"
     completed = []
     for job in jobs(p):
         if done(p, job, results, runs):
             continue
-        if deadline is not None and time.monotonic() > deadline:
+        longest = max([r["seconds"] for r in _json_lines(log) if r["kind"] == job.kind], default=0.0)
+        if deadline is not None and time.monotonic() + (longest if job.kind == "eval" else 0.0) > deadline:
+            print(f"-- stopping before: {job} (too little time left)", flush=True)
             break
         print(f"-- {job}", flush=True)
+        t0 = time.monotonic()
         run_job(p, job, Path(results), Path(runs), deadline)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with log.open("a") as f:
+            f.write(json.dumps({"job": str(job), "kind": job.kind, "seconds": round(time.monotonic() - t0, 1),
+                                "done": done(p, job, results, runs)}) + "\n")
         if not done(p, job, results, runs):
             break
         completed.append(job)

@@ -127,7 +127,11 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
     """
     specs = tuple(specs)
     out_dir = Path(out_dir)
+    if (out_dir / "collect.json").exists():
+        raise FileExistsError(f"{out_dir} already holds a finished collection; collect into another directory")
     out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in sorted(out_dir.glob("shard_*.npz")):  # of an unfinished collection: their indices would mix
+        stale.unlink()
     _atomic_savez(out_dir / "grids.npz", **scene_grids(specs))
     scenes, pools, template = env_scenes(specs, n_envs, episodes_per_scene)
     scene_of_env = np.arange(n_envs) % len(specs)
@@ -179,10 +183,11 @@ def load_dataset(data_dir) -> tuple[dict, dict]:
     paths = sorted(data_dir.glob("shard_*.npz"))
     if not paths:
         raise FileNotFoundError(f"no shard_*.npz in {data_dir}")
-    with np.load(paths[0]) as first:
-        if "history" not in first.files:
-            raise ValueError(f"{paths[0]} has fields {sorted(first.files)}: an old-format shard (whole frame "
-                             "queues); collect the data again with this version")
+    for p in paths:
+        with np.load(p) as shard:
+            if "history" not in shard.files:
+                raise ValueError(f"{p} has fields {sorted(shard.files)}: an old-format shard (whole frame "
+                                 "queues); collect the data again with this version")
     sizes = [len(np.load(p)["scene"]) for p in paths]
     data, start = None, 0
     for p, n in zip(paths, sizes):  # filled shard by shard: peak memory is the dataset plus one shard
@@ -192,6 +197,9 @@ def load_dataset(data_dir) -> tuple[dict, dict]:
             for k in shard.files:
                 data[k][start:start + n] = shard[k]
         start += n
+    hist = data["history"]
+    if not (np.array_equal(hist[:, -1], np.arange(len(hist))) and hist.max() < len(hist)):
+        raise ValueError(f"the shards in {data_dir} are not one collection: frame histories do not match their indices")
     return data, dict(np.load(data_dir / "grids.npz"))
 
 

@@ -193,18 +193,19 @@ class Trainer:
             "ratio_first": float(np.atleast_1d(history[0]["ratio_mean"])[0])}
 
     def iteration(self, it: int) -> dict:
-        keys = _keys(self.cfg.seed, it)
+        keys, t0 = _keys(self.cfg.seed, it), time.perf_counter()
         record = {"iteration": it} | self._collect(it, keys) | self._update(it, keys)
         self._set_state(self.best_tree)  # the next iteration starts from the best
         self.ckpt.save(it, self.best_tree, {"iteration": it, "best": self.best.state()})
+        record["iteration_s"] = time.perf_counter() - t0
         self.log.write(record, it)
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record
 
     def run(self, deadline: float | None = None) -> list[dict]:
         """The remaining iterations; with ``deadline`` (``time.monotonic()`` seconds) none starts
-        unless the longest one so far would still end before it (resume continues)."""
-        out, longest = [], 0.0
+        unless the longest one so far (earlier calls' included) would still end before it."""
+        out, longest = [], max([r.get("iteration_s", 0.0) for r in self.log.read()], default=0.0)
         for it in tqdm(range(self.start, self.cfg.iterations), desc="GRPO iterations",
                        initial=self.start, total=self.cfg.iterations):
             if deadline is not None and time.monotonic() + longest > deadline:

@@ -32,6 +32,18 @@ def test_cli_rejects_an_unreadable_policy(tmp_path):
         main(["--policy", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path)])
 
 
+SHIPPED_EPISODES_SHA256 = "ef6d084bad0864184371cea360e8f8286a6e3838b82f3532d6eebc6aa870ca99"
+
+
+def test_shipped_episode_files_are_unchanged():
+    import hashlib
+    h = hashlib.sha256()
+    for path in sorted(evaluate.EPISODES_DIR.glob("*.npy")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    assert h.hexdigest() == SHIPPED_EPISODES_SHA256  # the main result's episodes: never regenerate them
+
+
 def test_named_splits_read_their_shipped_episode_files():
     from jaxnav.envs import load_scene
     from mjx_envs.scene import episodes as ep

@@ -60,3 +60,19 @@ def test_cli_status_lists_every_job(capsys, tmp_path):
     assert main(["status", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "runs")]) == 0
     out = capsys.readouterr().out
     assert out.count("[ ]") == 30
+
+
+def test_no_evaluation_starts_that_the_logged_ones_say_would_overrun(tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "jobs.jsonl").write_text(json.dumps({"job": "x", "kind": "eval", "seconds": 1e6, "done": True}) + "\n")
+    assert main_result.run_pending(TINY, results, tmp_path / "runs", deadline=time.monotonic() + 600) == []
+    assert not any(results.glob("pretrained/**/summary.json"))
+
+
+def test_a_metrics_line_cut_short_does_not_break_status(tmp_path):
+    job = main_result.Job("train", "cluttered-easy", 7)
+    metrics = main_result.run_dir(tmp_path, "cluttered-easy", 7) / "metrics.jsonl"
+    metrics.parent.mkdir(parents=True)
+    metrics.write_text('{"iteration": 0, "mean_reward": 1.0}\n{"iteration": 1, "mean_')
+    assert main_result.done(TINY, job, tmp_path, tmp_path)  # iteration 0 is the last of the tiny protocol

@@ -1,5 +1,6 @@
 """Imitation pretraining: expert collection on disk, action/trajectory inverse, losses, train step, resume."""
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +46,21 @@ def test_collection_shapes_and_labels(data_dir):
     labels = jax.vmap(expert.act)(plan, jnp.asarray(data["pose"]))
     np.testing.assert_allclose(data["trajectory"], labels, atol=1e-5)
     assert not np.allclose(data["target"][0], data["target"][-1])  # the last tick is in the next episode
+
+
+def test_a_collection_is_never_mixed_with_another(data_dir, tmp_path):
+    with pytest.raises(FileExistsError, match="finished collection"):
+        pretrain.collect_expert([SPEC], n_envs=2, ticks=1, out_dir=data_dir, image_size=CFG.image_size)
+    partial = tmp_path / "partial"
+    shutil.copytree(data_dir, partial)
+    (partial / "collect.json").unlink()
+    (partial / "shard_00000.npz").unlink()  # a shard lost: the rest's histories point past the data
+    with pytest.raises(ValueError, match="not one collection"):
+        pretrain.load_dataset(partial)
+    pretrain.collect_expert([SPEC], n_envs=2, ticks=1, out_dir=partial, image_size=CFG.image_size,
+                            memory=CFG.memory_size, episodes_per_scene=2, shard_ticks=2, max_time=0.2)
+    assert sorted(p.name for p in partial.glob("shard_*.npz")) == ["shard_00000.npz"]  # stale shards removed
+    assert len(pretrain.load_dataset(partial)[0]["scene"]) == 2
 
 
 def test_old_format_shards_are_refused(tmp_path):
@@ -103,12 +119,16 @@ def test_train_steps_lower_loss(data_dir, params):
 def test_pretrain_resume(data_dir, params, tmp_path):
     pcfg = pretrain.tiny().replace(steps=2, ckpt_every=2)
     first = pretrain.pretrain(CFG, pcfg, data_dir, tmp_path, params=params)
+    log = tmp_path / "metrics.jsonl"
+    lines = [json.loads(l) for l in log.read_text().splitlines()]
+    assert lines[0]["elapsed_s"] <= lines[1]["elapsed_s"]
+    lines[1]["elapsed_s"] = 1000.0  # as if the first call had run 1000 s
+    log.write_text("".join(json.dumps(l) + "\n" for l in lines))
     resumed = pretrain.pretrain(CFG, pcfg.replace(steps=3), data_dir, tmp_path, resume=True, params=params)
     assert int(first.step) == 2 and int(resumed.step) == 3
     records = pretrain.MetricsLog(tmp_path, tensorboard=False).read()
     assert [r["step"] for r in records] == [1, 2, 3]
-    elapsed = [r["elapsed_s"] for r in records]
-    assert elapsed == sorted(elapsed) and elapsed[2] >= elapsed[1]  # wall time adds up across the resumed call
+    assert records[2]["elapsed_s"] > 1000.0  # wall time adds up across the resumed call
     assert (tmp_path / "loss.png").exists()
 
 

@@ -168,6 +168,14 @@ def test_episode_files_round_trip(tmp_path):
         ep.read_pairs(tmp_path / "bad.npy")
     with pytest.raises(ValueError, match="cannot read"):
         ep.read_pairs(tmp_path / "missing.npy")
+    far = pairs.copy()
+    far[2, 2:4] = 500.0  # a goal far outside the scene
+    with pytest.raises(ValueError, match="pairs 2: goal not reachable"):
+        ep.from_pairs(far, occupancy(scene))
+    spec = f"cluttered-hard:1?episodes={path}"
+    np.testing.assert_allclose(make_scene(spec, n_episodes=1)[1].goal, eps.goal, atol=1e-6)
+    with pytest.raises(ValueError, match="exclude each other"):
+        make_scene(spec + "&distance=2-5", n_episodes=1)
 
 
 def test_reads_navdp_sample_files():

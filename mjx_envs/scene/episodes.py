@@ -69,6 +69,11 @@ def from_pairs(pairs, grid: Grid | None = None) -> Episodes:
         for k, (s, g) in enumerate(zip(start, goal)):
             ij = grid.cell(g)
             geo[k] = geodesic(grid, s[None, :2], graph)[0, ij[0], ij[1]]
+        bad = np.flatnonzero(~np.isfinite(geo))
+        if len(bad):
+            raise NoReachableEpisode(f"start/goal pairs {', '.join(map(str, bad[:10]))}"
+                                     f"{' ...' if len(bad) > 10 else ''}: goal not reachable from start "
+                                     "on the free-space grid")
     f = np.float32
     return Episodes(start=start.astype(f), goal=goal.astype(f), geodesic=geo.astype(f))
 

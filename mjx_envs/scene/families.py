@@ -309,6 +309,8 @@ def generate(family: str, seed: int, n_episodes: int = 100, grid: GridConfig = G
 def _family_scene(family: str, seed: int, n_episodes: int, grid: GridConfig, opts: dict, spec: str):
     if "episodes" not in opts:
         return generate(family, seed, n_episodes, grid, distance=_distance(spec, opts))
+    if "distance" in opts:
+        raise ValueError(f"scene spec {spec!r}: options episodes and distance exclude each other")
     pairs = ep.read_pairs(opts["episodes"])
     scene, _ = generate(family, seed, 1, grid)
     return scene, ep.from_pairs(pairs, occupancy(scene, grid))

@@ -4,9 +4,11 @@ Pretrained vs GRPO-FT5 on the seen (training pool) and unseen (held-out) splits 
 ``cluttered-hard`` and ``home`` families, three seeds. The jobs run in a fixed order: every
 pretrained evaluation, then per (family, seed) the GRPO run and its evaluations. An
 evaluation is done once its ``summary.json`` exists (written after ``episodes.json``), a
-GRPO run once its last iteration is in ``metrics.jsonl``; a killed job is redone
-(evaluation) or resumed (training), so the protocol spans as many time-limited device
-calls as it needs. `table` recomputes every figure from the per-episode JSON.
+GRPO run once its last iteration is in ``metrics.jsonl`` or it has diverged (``diverged.json``:
+it ends there and its best checkpoint, else its starting policy, is what gets evaluated); a
+killed job is redone (evaluation) or resumed (training), so the protocol spans as many
+time-limited device calls as it needs. `table` recomputes every figure from the per-episode
+JSON and names the diverged runs.
 """
 from __future__ import annotations
 
@@ -90,19 +92,54 @@ def _json_lines(path: Path) -> list[dict]:
     return out
 
 
+def diverged(rdir: Path) -> dict | None:
+    """What a diverged GRPO run recorded in its run dir (None if it has not diverged)."""
+    path = Path(rdir) / "diverged.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def done(p: Protocol, job: Job, results: Path, runs: Path) -> bool:
     if job.kind == "eval":
         return (eval_dir(results, job) / "summary.json").exists()
+    if diverged(run_dir(runs, job.family, job.seed)) is not None:
+        return True
     last = p.train_config(job.family, job.seed).iterations - 1
     return any(r.get("iteration") == last for r in _json_lines(run_dir(runs, job.family, job.seed) / "metrics.jsonl"))
+
+
+def _train(p: Protocol, job: Job, rdir: Path, deadline: float | None) -> None:
+    """Runs or resumes the GRPO run; a divergence is recorded (the protocol goes on) instead of raised."""
+    try:
+        train.train(p.train_config(job.family, job.seed), rdir, policy=p.policy, resume=True, deadline=deadline)
+    except train.TrainingDiverged as e:
+        iterations = [r["iteration"] for r in _json_lines(rdir / "metrics.jsonl") if "iteration" in r]
+        record = {"error": str(e), "iterations_done": len(iterations),
+                  "has_best": (rdir / "run.json").exists() and _has_best(rdir)}
+        rdir.mkdir(parents=True, exist_ok=True)
+        (rdir / "diverged.json").write_text(json.dumps(record, indent=1))
+        print(f"-- {job} diverged: {e}", flush=True)
+
+
+def _has_best(rdir: Path) -> bool:
+    try:
+        train.load_run_policy(rdir)
+    except FileNotFoundError:
+        return False
+    return True
+
+
+def _fine_tuned_source(p: Protocol, rdir: Path) -> str:
+    """The run's best checkpoint; a run that diverged before saving one leaves its starting policy."""
+    info = diverged(rdir)
+    return p.policy if info is not None and not info["has_best"] else str(rdir)
 
 
 def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | None = None) -> None:
     rdir = run_dir(runs, job.family, job.seed)
     if job.kind == "train":
-        train.train(p.train_config(job.family, job.seed), rdir, policy=p.policy, resume=True, deadline=deadline)
+        _train(p, job, rdir, deadline)
         return
-    pcfg, params = train._base_policy(p.policy if job.policy == "pretrained" else str(rdir))
+    pcfg, params = train._base_policy(p.policy if job.policy == "pretrained" else _fine_tuned_source(p, rdir))
     evaluate.evaluate(params, pcfg, p.split_specs[job.split], [job.seed], p.eval_config(job.split),
                       eval_dir(results, job))
 
@@ -142,8 +179,9 @@ def seed_means(results, policy: str, family: str, split: str, seed: int) -> dict
     return summarize(json.loads(path.read_text()))
 
 
-def table(p: Protocol, results) -> str:
-    """Markdown: mean +- std over the seeds run, per family, split and policy; gains of GRPO-FT5."""
+def table(p: Protocol, results, runs=None) -> str:
+    """Markdown: mean +- std over the seeds run, per family, split and policy; gains of GRPO-FT5;
+    with ``runs``, the GRPO runs that diverged."""
     lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode |",
              "|---|---|---|---|---|---|---|---|"]
     gains = []
@@ -152,19 +190,25 @@ def table(p: Protocol, results) -> str:
             by_seed = {}
             for policy in POLICIES:
                 by_seed[policy] = {s: m for s in p.seeds if (m := seed_means(results, policy, family, split, s)) is not None}
-                runs = list(by_seed[policy].values())
-                if not runs:
+                evals = list(by_seed[policy].values())
+                if not evals:
                     lines.append(f"| {family} | {split} | {policy} | 0 | - | not run | | |")
                     continue
-                cells = [f"{np.mean([r[m] for r in runs]):.3f} +- {np.std([r[m] for r in runs]):.3f}" for m in METRICS]
-                lines.append(f"| {family} | {split} | {policy} | {len(runs)} | {runs[0]['episodes']} | " + " | ".join(cells) + " |")
+                cells = [f"{np.mean([r[m] for r in evals]):.3f} +- {np.std([r[m] for r in evals]):.3f}" for m in METRICS]
+                lines.append(f"| {family} | {split} | {policy} | {len(evals)} | {evals[0]['episodes']} | " + " | ".join(cells) + " |")
             paired = [s for s in p.seeds if s in by_seed["pretrained"] and s in by_seed["grpo-ft5"]]
             if paired:
                 d = {m: np.mean([by_seed["grpo-ft5"][s][m] - by_seed["pretrained"][s][m] for s in paired])
                      for m in METRICS}
                 gains.append(f"- {family} / {split} ({len(paired)} paired seeds): SR {100 * d['success_rate']:+.1f} points, SPL "
                              f"{100 * d['spl']:+.1f} points, collisions / episode {d['collisions_per_episode']:+.2f}")
-    return "\n".join(lines + ([""] + ["GRPO-FT5 minus pretrained, mean over the seeds both were run with:"] + gains if gains else [])) + "\n"
+    notes = [f"- {f} seed {s}: diverged after {d['iterations_done']} iterations "
+             f"({'its best checkpoint' if d['has_best'] else 'no checkpoint: the pretrained policy'} evaluated as "
+             f"grpo-ft5): {d['error']}" for f in p.families for s in p.seeds
+             if runs is not None and (d := diverged(run_dir(runs, f, s))) is not None]
+    lines += [""] + ["GRPO-FT5 minus pretrained, mean over the seeds both were run with:"] + gains if gains else []
+    lines += [""] + ["GRPO runs that diverged:"] + notes if notes else []
+    return "\n".join(lines) + "\n"
 
 
 def write_table(path, text: str) -> None:

@@ -76,3 +76,22 @@ def test_a_metrics_line_cut_short_does_not_break_status(tmp_path):
     metrics.parent.mkdir(parents=True)
     metrics.write_text('{"iteration": 0, "mean_reward": 1.0}\n{"iteration": 1, "mean_')
     assert main_result.done(TINY, job, tmp_path, tmp_path)  # iteration 0 is the last of the tiny protocol
+
+
+def test_a_diverged_run_is_recorded_and_the_protocol_goes_on(tmp_path, monkeypatch):
+    from jaxnav import train
+
+    def diverge(cfg, run_dir, **kw):
+        raise train.TrainingDiverged("iteration 0: non-finite GRPO update")
+
+    monkeypatch.setattr(train, "train", diverge)
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    done = main_result.run_pending(TINY, results, runs)
+    assert [j.kind for j in done] == ["eval", "eval", "train", "eval", "eval"]
+    record = main_result.diverged(main_result.run_dir(runs, "cluttered-easy", 7))
+    assert record == {"error": "iteration 0: non-finite GRPO update", "iterations_done": 0, "has_best": False}
+    text = main_result.table(TINY, results, runs)
+    assert "GRPO runs that diverged:" in text and "cluttered-easy seed 7: diverged after 0 iterations" in text
+    # no checkpoint: the pretrained policy stands in, so the paired gain is exactly zero
+    assert "SR +0.0 points, SPL +0.0 points, collisions / episode +0.00" in text
+    assert "diverged" not in main_result.table(TINY, results)

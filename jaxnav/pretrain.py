@@ -117,6 +117,51 @@ def _write_shard(out_dir: Path, index: int, records: list[dict], scene_of_env) -
     return int(valid.sum())
 
 
+def _tree_arrays(tree) -> list[np.ndarray]:
+    """The leaves of ``tree`` as numpy arrays (PRNG keys as their key data)."""
+    is_key = lambda x: jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+    return [np.asarray(jax.random.key_data(x) if is_key(x) else x) for x in jax.tree.leaves(tree)]
+
+
+def _tree_from_arrays(like, arrays):
+    """``like`` with its leaves replaced by ``arrays`` (from `_tree_arrays` of a tree of its structure)."""
+    leaves, treedef = jax.tree.flatten(like)
+    if len(arrays) != len(leaves):
+        raise ValueError(f"saved collection state has {len(arrays)} arrays, the envs {len(leaves)}")
+
+    def restore(x, a):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(jnp.asarray(a), impl=jax.random.key_impl(x))
+        if a.shape != x.shape:
+            raise ValueError(f"saved collection state has an array of shape {a.shape}, the envs {x.shape}")
+        return jnp.asarray(a, x.dtype)
+
+    return jax.tree.unflatten(treedef, [restore(x, a) for x, a in zip(leaves, arrays)])
+
+
+def _save_progress(out_dir: Path, settings: dict, progress: dict, envs) -> None:
+    """After a shard: everything the loop needs to go on (atomic, so a kill leaves the last one)."""
+    arrays = {f"env_{i:04d}": a for i, a in enumerate(_tree_arrays(envs))}
+    _atomic_savez(out_dir / "progress.npz", settings=np.asarray(json.dumps(settings)),
+                  **{f"progress_{k}": np.asarray(v) for k, v in progress.items()}, **arrays)
+
+
+def _load_progress(out_dir: Path, settings: dict, envs_like):
+    """(progress, envs) of an unfinished collection with these settings, else None."""
+    path = out_dir / "progress.npz"
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        saved = json.loads(str(z["settings"]))
+        if saved != settings:
+            diff = sorted(k for k in settings if saved.get(k) != settings[k])
+            raise ValueError(f"{out_dir} holds an unfinished collection with other settings ({', '.join(diff)}); "
+                             "collect into another directory or delete it")
+        progress = {k[len("progress_"):]: z[k] for k in z.files if k.startswith("progress_")}
+        envs = _tree_from_arrays(envs_like, [z[k] for k in sorted(f for f in z.files if f.startswith("env_"))])
+    return progress, envs
+
+
 def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int = 224, memory: int = 8,
                    episodes_per_scene: int = 4, max_time: float = 120.0, shard_ticks: int = 50,
                    seed: int = 0) -> dict:
@@ -124,16 +169,19 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
 
     The envs sharing a scene start at different episodes of its pool (the c-th copy at episode
     c) and step through it c copies apart on restart (with a new plan), so no two of them record
-    the same stream unless there are more copies than episodes. Returns {"samples", "shards", "restarts"}.
+    the same stream unless there are more copies than episodes. After every shard the loop's
+    state goes to ``progress.npz``: a killed collection, called again with the same settings,
+    goes on from its last shard and writes what an uninterrupted one would. Returns {"samples",
+    "shards", "restarts", ...}.
     """
     specs = tuple(specs)
     out_dir = Path(out_dir)
     if (out_dir / "collect.json").exists():
         raise FileExistsError(f"{out_dir} already holds a finished collection; collect into another directory")
+    settings = {"specs": list(specs), "n_envs": n_envs, "ticks": ticks, "image_size": image_size, "memory": memory,
+                "episodes_per_scene": episodes_per_scene, "max_time": max_time, "shard_ticks": shard_ticks,
+                "seed": seed}
     out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in sorted(out_dir.glob("shard_*.npz")):  # of an unfinished collection: their indices would mix
-        stale.unlink()
-    _atomic_savez(out_dir / "grids.npz", **scene_grids(specs))
     scenes, pools, template = env_scenes(specs, n_envs, episodes_per_scene)
     scene_of_env = np.arange(n_envs) % len(specs)
     env_grids = expert.stack_grids([occupancy(load_scene(specs[j], 1)[0]) for j in scene_of_env])
@@ -141,10 +189,9 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
     reset = jax.jit(venv.reset)
     tick = _make_tick(venv, image_size)
     copies = -(-n_envs // len(specs))  # envs per scene (at most)
-    counter = np.arange(n_envs, dtype=np.int64) // len(specs)
     key = jax.random.key(seed)
 
-    def start(states, done):
+    def start(counter, states, plans, done):
         eps = _episode(pools, counter)
         fresh = reset(jax.random.split(jax.random.fold_in(key, int(counter.sum())), n_envs), scenes, eps)
         fresh_plans = expert.plan_grid(env_grids, eps.goal)
@@ -154,16 +201,31 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
         return jax.tree.map(pick, fresh, states), jax.tree.map(pick, fresh_plans, plans)
 
     t0 = time.perf_counter()
-    states, plans = start(None, None)
-    records, samples, shards, restarts = [], 0, 0, 0
+    counter = np.arange(n_envs, dtype=np.int64) // len(specs)
+    states, plans = start(counter, None, None, None)
     history = _FrameHistory(n_envs, memory)
-    for t in tqdm(range(ticks), desc="collect expert"):
+    progress = {"tick": 0, "samples": 0, "shards": 0, "restarts": 0, "seconds": 0.0}
+    resumed = _load_progress(out_dir, settings, (states, plans))
+    if resumed is None:
+        _atomic_savez(out_dir / "grids.npz", **scene_grids(specs))
+    else:
+        progress, (states, plans) = resumed
+        counter, history.ids = progress["counter"].copy(), progress["history_ids"].copy()
+        history.next = int(progress["history_next"])
+    first, samples, shards, restarts = (int(progress[k]) for k in ("tick", "samples", "shards", "restarts"))
+    earlier_s = float(progress["seconds"])
+    for stale in sorted(out_dir.glob("shard_*.npz")):  # written after the last saved progress: indices would mix
+        if int(stale.stem.split("_")[1]) >= shards:
+            stale.unlink()
+    records = []
+    for t in tqdm(range(first, ticks), desc="collect expert", initial=first, total=ticks):
         states, rec = tick(states, plans)
         rec = jax.device_get(rec)
         rec["history"] = np.full((n_envs, memory), -1, np.int64)
         rec["history"][rec["valid"]] = history.add(rec["valid"])
         records.append(rec)
-        if len(records) == shard_ticks or t == ticks - 1:
+        shard_done = len(records) == shard_ticks or t == ticks - 1
+        if shard_done:
             samples += _write_shard(out_dir, shards, records, scene_of_env)
             shards, records = shards + 1, []
         done = np.asarray(states.done)
@@ -171,11 +233,16 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
             counter += copies * done
             restarts += int(done.sum())
             history.restart(done)
-            states, plans = start(states, jnp.asarray(done))
-    info = {"samples": samples, "shards": shards, "restarts": restarts, "specs": list(specs), "n_envs": n_envs,
-            "ticks": ticks, "image_size": image_size, "memory": memory, "seed": seed,
-            "seconds": round(time.perf_counter() - t0, 1), "device": jax.devices()[0].device_kind}
+            states, plans = start(counter, states, plans, jnp.asarray(done))
+        if shard_done and t < ticks - 1:
+            _save_progress(out_dir, settings, {
+                "tick": t + 1, "samples": samples, "shards": shards, "restarts": restarts, "counter": counter,
+                "history_ids": history.ids, "history_next": history.next,
+                "seconds": earlier_s + time.perf_counter() - t0}, (states, plans))
+    info = {"samples": samples, "shards": shards, "restarts": restarts, **settings, "resumed_at_tick": first,
+            "seconds": round(earlier_s + time.perf_counter() - t0, 1), "device": jax.devices()[0].device_kind}
     (out_dir / "collect.json").write_text(json.dumps(info, indent=1))
+    (out_dir / "progress.npz").unlink(missing_ok=True)
     return info
 
 

@@ -147,3 +147,30 @@ def test_time_limit_stops_with_a_checkpoint_and_export_loads(data_dir, params, t
     assert facts["step"] == 1 and facts["samples"] == 6 and facts["collection"]["samples"] == 6
     assert facts["train_seconds"] > 0 and facts["device"] and set(facts["loss_last"]) >= {"loss", "eps_loss"}
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b)), loaded, state.params)
+
+
+def test_a_killed_collection_goes_on_from_its_last_shard(data_dir, tmp_path, monkeypatch):
+    kw = dict(n_envs=2, ticks=3, image_size=CFG.image_size, memory=CFG.memory_size, episodes_per_scene=2,
+              shard_ticks=2, max_time=0.2)
+    write = pretrain._write_shard
+
+    def killed_at_second_shard(out_dir, index, *a):
+        if index == 1:
+            raise KeyboardInterrupt
+        return write(out_dir, index, *a)
+
+    out = tmp_path / "killed"
+    monkeypatch.setattr(pretrain, "_write_shard", killed_at_second_shard)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain.collect_expert([SPEC], out_dir=out, **kw)
+    monkeypatch.setattr(pretrain, "_write_shard", write)
+    assert (out / "progress.npz").exists() and not (out / "collect.json").exists()
+    with pytest.raises(ValueError, match="other settings \\(ticks\\)"):
+        pretrain.collect_expert([SPEC], out_dir=out, **{**kw, "ticks": 4})
+    info = pretrain.collect_expert([SPEC], out_dir=out, **kw)
+    assert info["resumed_at_tick"] == 2 and info["shards"] == 2 and info["restarts"] == 2
+    assert not (out / "progress.npz").exists()
+    resumed, whole = pretrain.load_dataset(out)[0], pretrain.load_dataset(data_dir)[0]
+    assert resumed.keys() == whole.keys()
+    for k in whole:  # the same data as the uninterrupted collection
+        np.testing.assert_allclose(resumed[k], whole[k], atol=1e-6, err_msg=k)

@@ -117,7 +117,10 @@ def bench_jax(cfg, params_by_precision, b, g, reps, unroll=1):
 
 
 def fast_mode_error(cfg, params_by_precision, b, g):
-    """Max abs trajectory error (m) and critic error relative to max |critic| against float32."""
+    """Max abs trajectory error (m) and critic error relative to max |critic| against float32
+    (nothing unless float32 is among the modes timed)."""
+    if "float32" not in params_by_precision:
+        return {}
     obs, noise = make_inputs(cfg, b, g, seed=1)
     ref = sampler.sample(params_by_precision["float32"], cfg, obs, noise, precision="float32")
     out = {}

@@ -17,7 +17,8 @@ from jaxnav.config import POLICY_PRESETS, policy_preset
 def parse(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description="NavDP imitation pretraining")
     sub = ap.add_subparsers(dest="command", required=True)
-    c = sub.add_parser("collect", help="drive batched envs with the expert and write .npz shards")
+    c = sub.add_parser("collect", help="drive batched envs with the expert and write .npz shards "
+                                       "(a killed collection, run again with the same flags, goes on from its last shard)")
     c.add_argument("--scenes", required=True, help="comma-separated scene specs")
     c.add_argument("--envs", type=int, default=8)
     c.add_argument("--ticks", type=int, default=200)

@@ -38,7 +38,7 @@ def main(argv=None) -> int:
         for job in main_result.jobs(protocol):
             print(f"[{'x' if main_result.done(protocol, job, args.results, args.runs) else ' '}] {job}")
     if args.command == "table":
-        text = main_result.table(protocol, args.results, args.runs)
+        text = main_result.table(protocol, args.results)
         print(text)
         if args.write:
             main_result.write_table(ROOT / "RESULTS.md", text)

@@ -4,8 +4,9 @@ Pretrained vs GRPO-FT5 on the seen (training pool) and unseen (held-out) splits 
 ``cluttered-hard`` and ``home`` families, three seeds. The jobs run in a fixed order: every
 pretrained evaluation, then per (family, seed) the GRPO run and its evaluations. An
 evaluation is done once its ``summary.json`` exists (written after ``episodes.json``), a
-GRPO run once its last iteration is in ``metrics.jsonl`` or it has diverged (``diverged.json``:
-it ends there and its best checkpoint, else its starting policy, is what gets evaluated); a
+GRPO run once its last iteration is in ``metrics.jsonl`` or it has diverged (recorded with the
+results, ``grpo-ft5/FAMILY/diverged-seedS.json``: it ends there and its best checkpoint, else
+its starting policy, is what gets evaluated); a
 killed job is redone (evaluation) or resumed (training), so the protocol spans as many
 time-limited device calls as it needs. `table` recomputes every figure from the per-episode
 JSON and names the diverged runs.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +24,7 @@ import numpy as np
 
 from jaxnav import evaluate, train
 from jaxnav.collect import summarize
+from jaxnav.runlog import Checkpoints
 
 SEEDS = (1234, 42, 10)
 FAMILIES = {"cluttered-hard": ("paper", ("seen", "unseen")), "home": ("paper-home", ("home-seen", "home-unseen"))}
@@ -92,54 +95,58 @@ def _json_lines(path: Path) -> list[dict]:
     return out
 
 
-def diverged(rdir: Path) -> dict | None:
-    """What a diverged GRPO run recorded in its run dir (None if it has not diverged)."""
-    path = Path(rdir) / "diverged.json"
+def diverged_path(results: Path, family: str, seed: int) -> Path:
+    """Where a diverged GRPO run is recorded: beside its evaluations (kept with the results)."""
+    return Path(results) / "grpo-ft5" / family / f"diverged-seed{seed}.json"
+
+
+def diverged(results: Path, family: str, seed: int) -> dict | None:
+    """What a diverged GRPO run recorded (None if it has not diverged)."""
+    path = diverged_path(results, family, seed)
     return json.loads(path.read_text()) if path.exists() else None
 
 
 def done(p: Protocol, job: Job, results: Path, runs: Path) -> bool:
     if job.kind == "eval":
         return (eval_dir(results, job) / "summary.json").exists()
-    if diverged(run_dir(runs, job.family, job.seed)) is not None:
+    if diverged(results, job.family, job.seed) is not None:
         return True
     last = p.train_config(job.family, job.seed).iterations - 1
     return any(r.get("iteration") == last for r in _json_lines(run_dir(runs, job.family, job.seed) / "metrics.jsonl"))
 
 
-def _train(p: Protocol, job: Job, rdir: Path, deadline: float | None) -> None:
+def _train(p: Protocol, job: Job, rdir: Path, results: Path, deadline: float | None) -> None:
     """Runs or resumes the GRPO run; a divergence is recorded (the protocol goes on) instead of raised."""
     try:
         train.train(p.train_config(job.family, job.seed), rdir, policy=p.policy, resume=True, deadline=deadline)
     except train.TrainingDiverged as e:
         iterations = [r["iteration"] for r in _json_lines(rdir / "metrics.jsonl") if "iteration" in r]
-        record = {"error": str(e), "iterations_done": len(iterations),
-                  "has_best": (rdir / "run.json").exists() and _has_best(rdir)}
-        rdir.mkdir(parents=True, exist_ok=True)
-        (rdir / "diverged.json").write_text(json.dumps(record, indent=1))
+        ckpt = Checkpoints(rdir)
+        try:
+            has_best = ckpt.best_step() is not None
+        finally:
+            ckpt.close()
+        path = diverged_path(results, job.family, job.seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps({"error": str(e), "iterations_done": len(iterations), "has_best": has_best}, indent=1))
+        os.replace(tmp, path)
         print(f"-- {job} diverged: {e}", flush=True)
 
 
-def _has_best(rdir: Path) -> bool:
-    try:
-        train.load_run_policy(rdir)
-    except FileNotFoundError:
-        return False
-    return True
-
-
-def _fine_tuned_source(p: Protocol, rdir: Path) -> str:
+def _fine_tuned_source(p: Protocol, job: Job, results: Path, rdir: Path) -> str:
     """The run's best checkpoint; a run that diverged before saving one leaves its starting policy."""
-    info = diverged(rdir)
+    info = diverged(results, job.family, job.seed)
     return p.policy if info is not None and not info["has_best"] else str(rdir)
 
 
 def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | None = None) -> None:
     rdir = run_dir(runs, job.family, job.seed)
     if job.kind == "train":
-        _train(p, job, rdir, deadline)
+        _train(p, job, rdir, Path(results), deadline)
         return
-    pcfg, params = train._base_policy(p.policy if job.policy == "pretrained" else _fine_tuned_source(p, rdir))
+    source = p.policy if job.policy == "pretrained" else _fine_tuned_source(p, job, Path(results), rdir)
+    pcfg, params = train._base_policy(source)
     evaluate.evaluate(params, pcfg, p.split_specs[job.split], [job.seed], p.eval_config(job.split),
                       eval_dir(results, job))
 
@@ -179,9 +186,9 @@ def seed_means(results, policy: str, family: str, split: str, seed: int) -> dict
     return summarize(json.loads(path.read_text()))
 
 
-def table(p: Protocol, results, runs=None) -> str:
+def table(p: Protocol, results) -> str:
     """Markdown: mean +- std over the seeds run, per family, split and policy; gains of GRPO-FT5;
-    with ``runs``, the GRPO runs that diverged."""
+    the GRPO runs that diverged."""
     lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode |",
              "|---|---|---|---|---|---|---|---|"]
     gains = []
@@ -205,7 +212,7 @@ def table(p: Protocol, results, runs=None) -> str:
     notes = [f"- {f} seed {s}: diverged after {d['iterations_done']} iterations "
              f"({'its best checkpoint' if d['has_best'] else 'no checkpoint: the pretrained policy'} evaluated as "
              f"grpo-ft5): {d['error']}" for f in p.families for s in p.seeds
-             if runs is not None and (d := diverged(run_dir(runs, f, s))) is not None]
+             if (d := diverged(results, f, s)) is not None]
     lines += [""] + ["GRPO-FT5 minus pretrained, mean over the seeds both were run with:"] + gains if gains else []
     lines += [""] + ["GRPO runs that diverged:"] + notes if notes else []
     return "\n".join(lines) + "\n"

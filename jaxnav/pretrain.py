@@ -241,7 +241,9 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
                 "seconds": earlier_s + time.perf_counter() - t0}, (states, plans))
     info = {"samples": samples, "shards": shards, "restarts": restarts, **settings, "resumed_at_tick": first,
             "seconds": round(earlier_s + time.perf_counter() - t0, 1), "device": jax.devices()[0].device_kind}
-    (out_dir / "collect.json").write_text(json.dumps(info, indent=1))
+    tmp = out_dir / "collect.json.tmp"  # collect.json marks the collection finished: atomic
+    tmp.write_text(json.dumps(info, indent=1))
+    os.replace(tmp, out_dir / "collect.json")
     (out_dir / "progress.npz").unlink(missing_ok=True)
     return info
 

@@ -1,5 +1,6 @@
 """The main-result protocol's jobs, resumption and table, on a tiny protocol (CPU-sized)."""
 import json
+import shutil
 import time
 
 import pytest
@@ -88,10 +89,11 @@ def test_a_diverged_run_is_recorded_and_the_protocol_goes_on(tmp_path, monkeypat
     results, runs = tmp_path / "results", tmp_path / "runs"
     done = main_result.run_pending(TINY, results, runs)
     assert [j.kind for j in done] == ["eval", "eval", "train", "eval", "eval"]
-    record = main_result.diverged(main_result.run_dir(runs, "cluttered-easy", 7))
+    record = main_result.diverged(results, "cluttered-easy", 7)  # kept with the results, not the run
     assert record == {"error": "iteration 0: non-finite GRPO update", "iterations_done": 0, "has_best": False}
-    text = main_result.table(TINY, results, runs)
+    shutil.rmtree(runs, ignore_errors=True)  # run dirs are not kept: the record and the table do not need them
+    assert main_result.done(TINY, main_result.Job("train", "cluttered-easy", 7), results, runs)
+    text = main_result.table(TINY, results)
     assert "GRPO runs that diverged:" in text and "cluttered-easy seed 7: diverged after 0 iterations" in text
     # no checkpoint: the pretrained policy stands in, so the paired gain is exactly zero
     assert "SR +0.0 points, SPL +0.0 points, collisions / episode +0.00" in text
-    assert "diverged" not in main_result.table(TINY, results)

@@ -3,7 +3,8 @@
 One observation = encoders + G-candidate DDPM chain (K steps) + critic. Reports latency per
 batch, trajectories/s, peak device memory, the fraction of the device's measured bf16
 matmul rate reached (architecture FLOPs counted analytically), and the fast modes' error
-against float32 on identical noise.
+against float32 on identical noise. The PyTorch baseline runs in a child process of the same
+run on the same device, so the two frameworks never share a CUDA context.
 
     python -m benchmarks.sampling --batches 1,8,32,128 --write   # GPU
     python -m benchmarks.sampling --preset tiny --batches 1 --reps 2   # smoke
@@ -12,13 +13,15 @@ against float32 on identical noise.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # leave room for torch in the same process
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # leave room for the PyTorch baseline
 
 import numpy as np
 import jax
@@ -85,6 +88,11 @@ def make_inputs(cfg: PolicyConfig, b: int, g: int, seed: int = 0):
     return obs, sampler.draw_noise(jax.random.key(seed), cfg, b, g)
 
 
+def stage(msg: str) -> None:
+    """A progress line on stderr, so a call cut off by its time limit still shows how far it got."""
+    print(f"[sampling] {msg}", file=sys.stderr, flush=True)
+
+
 def report(lines: list[str], write: bool) -> None:
     """Print a benchmark's Markdown section; with ``write``, append it to RESULTS.md."""
     text = "\n".join(lines) + "\n"
@@ -107,6 +115,7 @@ def bench_jax(cfg, params_by_precision, b, g, reps, unroll=1):
         def run():
             return sampler.sample(params, cfg, obs, noise, precision=precision,
                                   unroll=unroll).trajectories.block_until_ready()
+        stage(f"B={b} jax {precision}: compiling")
         t0 = time.perf_counter()
         run()
         compile_s = time.perf_counter() - t0
@@ -189,6 +198,38 @@ def bench_torch(torch, model, device, cfg, b, g, reps):
     return out, mem
 
 
+def torch_baseline(preset: str, batches: list[int], g: int, reps: int, timeout_s: float) -> dict:
+    """The PyTorch baseline in a process of its own (no CUDA context shared with JAX, which makes
+    its inputs on the CPU there): {batch: ({mode: seconds}, peak GiB)}; {} if it fails or runs
+    past ``timeout_s``, with the reason on stderr."""
+    cmd = [sys.executable, "-m", "benchmarks.sampling", "--torch-worker", "--preset", preset,
+           "--batches", ",".join(map(str, batches)), "--samples", str(g), "--reps", str(reps)]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    try:
+        done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired as e:
+        stage(f"PyTorch baseline: no result within {timeout_s:.0f} s; its last output: {(e.stderr or '')[-500:]!r}")
+        return {}
+    if done.returncode != 0:
+        stage(f"PyTorch baseline failed (exit {done.returncode}): {done.stderr[-2000:]}")
+        return {}
+    rows = json.loads(done.stdout.strip().splitlines()[-1])
+    return {int(b): (times, mem) for b, (times, mem) in rows.items()}
+
+
+def torch_worker(args) -> None:
+    """Child side of ``torch_baseline``: prints one JSON line {batch: [{mode: s}, peak GiB]}."""
+    cfg = policy_preset(args.preset)
+    t0 = time.perf_counter()
+    ref = torch_reference(cfg)
+    stage(f"PyTorch baseline on {ref[2]} built in {time.perf_counter() - t0:.1f} s")
+    rows = {}
+    for b in (int(x) for x in args.batches.split(",")):
+        rows[b] = bench_torch(*ref, cfg, b, args.samples, max(2, args.reps // 3))
+        stage(f"PyTorch B={b}: {rows[b][0]}")
+    print(json.dumps(rows))
+
+
 # -- report ------------------------------------------------------------------------------
 def fmt(x, spec="{:.1f}"):
     return "-" if x is None else spec.format(x)
@@ -205,7 +246,11 @@ def main(argv=None):
     ap.add_argument("--write", action="store_true", help="append the table to benchmarks/RESULTS.md")
     ap.add_argument("--breakdown", action="store_true", help="time the sampler's parts instead (JAX only)")
     ap.add_argument("--unroll", type=int, default=1, help="reverse steps per iteration of the compiled chain loop")
+    ap.add_argument("--torch-timeout", type=float, default=600.0, help="seconds for the PyTorch baseline process")
+    ap.add_argument("--torch-worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.torch_worker:
+        return torch_worker(args)
 
     cfg, g = policy_preset(args.preset), args.samples
     batches = [int(x) for x in args.batches.split(",")]
@@ -218,7 +263,8 @@ def main(argv=None):
     if args.breakdown:
         return report_breakdown(cfg, by_precision, batches, g, args, dev)
     rate = matmul_rate() if on_gpu else None
-    torch_ref = torch_reference(cfg) if torch_batches else None
+    stage(f"bf16 matmul rate: {rate / 1e12:.0f} TFLOP/s" if rate else "no GPU: no matmul rate")
+    torch_rows = torch_baseline(args.preset, torch_batches, g, args.reps, args.torch_timeout) if torch_batches else {}
 
     lines = [f"### Sampling, preset `{args.preset}`, G={g}, K={cfg.diffusion_steps}, unroll {args.unroll} on "
              f"{dev.device_kind} ({time.strftime('%Y-%m-%d')})", ""]
@@ -232,8 +278,8 @@ def main(argv=None):
         for mode, sec in jax_times.items():
             util = None if rate is None else 100 * flops / sec / rate
             lines.append(f"| {b} | jax | {mode} | {sec * 1e3:.2f} | {b * g / sec:.0f} | {fmt(util)} | {fmt(jax_mem, '{:.2f}')} |")
-        if b in torch_batches:
-            torch_times, torch_mem = bench_torch(*torch_ref, cfg, b, g, max(2, args.reps // 3))
+        if b in torch_rows:
+            torch_times, torch_mem = torch_rows[b]
             for mode, sec in torch_times.items():
                 lines.append(f"| {b} | torch | {mode} | {sec * 1e3:.2f} | {b * g / sec:.0f} | - | {fmt(torch_mem, '{:.2f}')} |")
             best_jax, best_torch = min(jax_times.values()), min(torch_times.values())
@@ -241,6 +287,8 @@ def main(argv=None):
         print("\n".join(lines[-(len(jax_times) + 3):]), flush=True)
     errors = fast_mode_error(cfg, by_precision, min(batches), g)
     lines += ["", "Speed-up in trajectories/s, same run: " + "; ".join(speedups) if speedups else ""]
+    if set(torch_batches) - set(torch_rows):
+        lines.append(f"PyTorch baseline missing for B = {sorted(set(torch_batches) - set(torch_rows))} (see stderr).")
     for mode, (traj_err, critic_err) in errors.items():
         lines.append(f"Fast mode `{mode}` vs float32 (same noise): max |trajectory error| {traj_err:.2e} m, "
                      f"critic error {critic_err:.2e} of max |critic|.")

@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -43,8 +44,12 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
     run_dir, records = tiny_run
     cfg = train.tiny()
     train.train(dataclasses.replace(cfg, iterations=1), tmp_path)  # stops after iteration 0, as if killed
-    ckpt = Checkpoints(tmp_path)  # ... between iteration 0's latest and best saves
-    ckpt.best.delete(0)
+    # ... between iteration 0's latest and best saves, or carried to a fresh machine with only
+    # checkpoints/, run.json and metrics.jsonl (the buffer is refilled every iteration anyway)
+    for part in ("best", "buffer", "tb", "metrics.png"):
+        path = tmp_path / part
+        shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+    ckpt = Checkpoints(tmp_path)
     assert ckpt.best_step() is None
     ckpt.close()
     resumed = train.train(cfg, tmp_path, resume=True)

@@ -32,7 +32,7 @@ class CollectConfig:
     max_episode_time: float = 120.0  # s
     max_ticks: int = 100_000  # safety bound on ticks per collection
     executed: str = "critic"  # which candidate the robot follows: NavDP's critic pick, best reward, random
-    precision: str = "float32"
+    precision: str = "tf32"  # the sampler's; as the update's default, so the first ratios are ~1
     episodes_per_scene: int = 32  # start/goal pool size per scene
 
 

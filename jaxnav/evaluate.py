@@ -61,23 +61,27 @@ class EvalConfig:
 
 
 def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env):
-    """Jitted ``step(params, states, key) -> (states, samples, rewards)``."""
-    reward_cfg = reward.RewardConfig()
+    """Jitted ``step(params, states, key) -> (states, samples)``: sample, pick by NavDP's rule, act."""
 
     @jax.jit
     def step(params, states, key):
         obs = states.obs
         noise = sampler.draw_noise(key, policy_cfg, obs.goal.shape[0], policy_cfg.num_samples)
         s = sampler.sample(params, policy_cfg, policy_observation(obs, policy_cfg), noise, precision=cfg.precision)
-        rewards = reward.batch_group_reward(jnp.cumsum(s.actions / 4.0, axis=-2)[..., :2], obs.goal, obs.depth,
-                                            reward_cfg)
         if cfg.stop_threshold is None:
             chosen = jnp.take_along_axis(s.trajectories, s.best[:, None, None, None], axis=1)[:, 0]
         else:
             chosen = agent.stop_rule_per_env(s.trajectories, s.critic, s.best, cfg.stop_threshold)
-        return env.step(states, chosen), s, rewards
+        return env.step(states, chosen), s
 
     return step
+
+
+@jax.jit
+def _candidate_rewards(actions, obs):
+    """GRPO rewards [B, G] of the candidates, for the pictures (not needed to act)."""
+    return reward.batch_group_reward(jnp.cumsum(actions / 4.0, axis=-2)[..., :2], obs.goal, obs.depth,
+                                     reward.RewardConfig())
 
 
 @functools.lru_cache(maxsize=8)
@@ -103,10 +107,11 @@ def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed:
     max_ticks = int(round(cfg.max_episode_time / pg.cfg.tick))
     paths, shots = [np.asarray(states.pose[:, :2])], []
     for t in tqdm(range(max_ticks), desc=f"eval seed {seed}", leave=False):
-        states, s, rewards = step(params, states, jax.random.fold_in(k_ticks, t))
+        obs = states.obs
+        states, s = step(params, states, jax.random.fold_in(k_ticks, t))
         paths.append(np.asarray(states.pose[:, :2]))
         if t in (0, max_ticks // 4) and out_dir is not None:
-            shots.append((t, jax.device_get((states.obs, s.trajectories, rewards, states.pose))))
+            shots.append((t, jax.device_get((obs, s.trajectories, _candidate_rewards(s.actions, obs), states.pose))))
         if bool(np.all(np.asarray(states.done))):
             break
     m = jax.device_get(task.metrics(states, pg.cfg.tick))
@@ -186,7 +191,7 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
     records = []
     for seed in seeds:
         records += run_episodes(params, policy_cfg, specs, cfg, seed, out_dir if cfg.pictures else None)
-    summary = aggregate(records)
+    summary = {**aggregate(records), "precision": cfg.precision}
     (out_dir / "episodes.json").write_text(json.dumps(records, indent=1))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     (out_dir / "summary.md").write_text(markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))

@@ -41,6 +41,7 @@ class Protocol:
     split_specs: dict = field(default_factory=lambda: dict(evaluate.SPLITS))  # split -> scene specs
     episodes: dict = field(default_factory=lambda: dict(evaluate.SPLIT_EPISODES))  # split -> episodes per scene
     max_episode_time: float = 120.0
+    eval_precision: str = "bf16"  # the sampler's in evaluations (both policies alike); see experiments/RESULTS.md
     train_overrides: dict = field(default_factory=dict)  # `train.replace_nested` overrides of every preset
 
     def train_config(self, family: str, seed: int) -> train.TrainConfig:
@@ -49,7 +50,8 @@ class Protocol:
 
     def eval_config(self, split: str) -> evaluate.EvalConfig:
         return dataclasses.replace(evaluate.EvalConfig(), episodes_per_scene=self.episodes[split],
-                                   max_episode_time=self.max_episode_time, pictures=0)
+                                   max_episode_time=self.max_episode_time, pictures=0,
+                                   precision=self.eval_precision)
 
 
 @dataclass(frozen=True)

@@ -147,7 +147,7 @@ def breakdown(cfg, params, b, g, precision, reps):
     keys/values, the K-step chain (which computes the cross keys/values again), and the critic
     pass; the parts' sum exceeds ``sample`` by that and by the extra launches."""
     obs, noise = make_inputs(cfg, b, g)
-    with sampler._precision(precision):
+    with sampler.precision_scope(precision):
         encode = jax.jit(lambda p, o: sampler.encode(p, cfg, o, "pointgoal", precision))
         memory, goal = encode(params, obs)
         static = jax.jit(lambda p, m, gl: sampler._apply(sampler._model(cfg, precision), p,

@@ -74,7 +74,8 @@ def _precision_setting(precision: str) -> tuple:
 
 
 @contextlib.contextmanager
-def _precision(precision: str):
+def precision_scope(precision: str):
+    """The matmul precision of ``precision`` for the computations traced inside."""
     with jax.default_matmul_precision(_precision_setting(precision)[1]):
         yield
 
@@ -172,7 +173,7 @@ def _pick_values(critic, actions, task: str):
 def sample(params, cfg: PolicyConfig, obs: Observation, noise: Noise, task: str = "pointgoal",
            precision: str = "float32", std_floor: float = 0.1, unroll: int = 1) -> Samples:
     """Sample G = noise.init.shape[1] candidates for each of B observations (one compiled program)."""
-    with _precision(precision):
+    with precision_scope(precision):
         memory, goal = encode(params, cfg, obs, task, precision)
         actions, chain, static = denoise(params, cfg, memory, goal, noise, precision, std_floor, unroll)
         critic = _pick_values(score(params, cfg, actions, static, precision), actions, task)
@@ -193,7 +194,7 @@ def chain_log_prob(params, cfg: PolicyConfig, memory, goal_embed, chain_x, k_pri
     if not 1 <= k_prime <= k:
         raise ValueError(f"k_prime must be in [1, {k}], got {k_prime}")
     model, sched = _model(cfg, precision), diffusion.make_schedule(k)
-    with _precision(precision):
+    with precision_scope(precision):
         static = _apply(model, params, NavDP.static_cond_kv, goal_embed, memory)
         steps = jnp.arange(k - k_prime, k)
 

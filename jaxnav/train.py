@@ -97,8 +97,9 @@ def make_scorer(policy_cfg: PolicyConfig, cfg: TrainConfig):
     def score(params, groups, key):
         n, g = groups["rewards"].shape
         noise = sampler.draw_noise(key, policy_cfg, n, g)
-        with jax.default_matmul_precision("highest"):
-            actions, _, _ = sampler.denoise(params, policy_cfg, groups["memory"], groups["goal_embed"], noise)
+        with sampler.precision_scope(cfg.collect.precision):  # scored as sampled
+            actions, _, _ = sampler.denoise(params, policy_cfg, groups["memory"], groups["goal_embed"], noise,
+                                            cfg.collect.precision)
         traj_xy = jnp.cumsum(actions / 4.0, axis=-2)[..., :2]
         terms = jax.vmap(lambda t, goal, occ, infl: reward.reward_terms(t, goal, occ, infl, cfg.reward))(
             traj_xy, groups["goal"], groups["occ"], groups["infl"])

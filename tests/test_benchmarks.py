@@ -29,3 +29,26 @@ def test_a_pytorch_baseline_past_its_time_is_reported_missing(capsys):
     captured = capsys.readouterr()
     assert "| 1 | torch |" not in captured.out and "PyTorch baseline missing for B = [1]" in captured.out
     assert "no result within 0 s" in captured.err
+
+
+def test_eval_tick_benchmark_times_the_tick_and_its_parts(capsys):
+    from benchmarks import eval_tick
+    eval_tick.main(["--policy", "random:tiny:0", "--episodes", "1", "--ticks", "1", "--precisions", "float32"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 8 |")]
+    assert [r.split(" | ")[2] for r in rows] == ["tick", "sampler", "env step"]
+    assert all(float(r.split(" | ")[4]) > 0 for r in rows)
+
+
+def test_trace_summary_sums_device_events_by_name(tmp_path):
+    import gzip
+    import json
+    from benchmarks import eval_tick
+    events = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
+              {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0"}},
+              {"ph": "X", "pid": 1, "name": "host op", "dur": 9000.0},
+              {"ph": "X", "pid": 2, "name": "fusion.1", "dur": 1500.0},
+              {"ph": "X", "pid": 2, "name": "fusion.1", "dur": 500.0},
+              {"ph": "X", "pid": 2, "name": "gemm", "dur": 3000.0}]
+    path = tmp_path / "perfetto_trace.json.gz"
+    path.write_bytes(gzip.compress(json.dumps({"traceEvents": events}).encode()))
+    assert eval_tick.summarize_trace(path) == [("gemm", 3.0, 1), ("fusion.1", 2.0, 2)]

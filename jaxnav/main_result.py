@@ -1,8 +1,8 @@
 """The paper's main result at our scale (issue 5) as resumable jobs.
 
 Pretrained vs GRPO-FT5 on the seen (training pool) and unseen (held-out) splits of the
-``cluttered-hard`` and ``home`` families, three seeds. The jobs run in a fixed order: every
-pretrained evaluation, then per (family, seed) the GRPO run and its evaluations. An
+``cluttered-hard`` and ``home`` families, three seeds. The jobs run in a fixed order: per
+(family, seed) the pretrained evaluations, the GRPO run and its evaluations. An
 evaluation is done once its ``summary.json`` exists (written after ``episodes.json``), a
 GRPO run once its last iteration is in ``metrics.jsonl`` or it has diverged (recorded with the
 results, ``grpo-ft5/FAMILY/diverged-seedS.json``: it ends there and its best checkpoint, else
@@ -69,11 +69,12 @@ class Job:
 
 
 def jobs(p: Protocol) -> list[Job]:
-    """Every job of the protocol, in the order they run."""
-    out = [Job("eval", f, s, "pretrained", split) for f, (_, splits) in p.families.items()
-           for split in splits for s in p.seeds]
+    """Every job of the protocol, in the order they run: per family and seed, the pretrained
+    evaluations, the GRPO run and its evaluations (so that paired seeds complete early)."""
+    out = []
     for f, (_, splits) in p.families.items():
         for s in p.seeds:
+            out += [Job("eval", f, s, "pretrained", split) for split in splits]
             out += [Job("train", f, s)] + [Job("eval", f, s, "grpo-ft5", split) for split in splits]
     return out
 

@@ -15,10 +15,13 @@ TINY = main_result.Protocol(
 
 def test_job_order_and_count():
     names = [str(j) for j in main_result.jobs(main_result.Protocol(policy="p"))]
-    assert len(names) == 2 * 2 * 3 + 2 * 3 * 3  # pretrained evals; per (family, seed) a run and two evals
-    assert names[0] == "evaluate pretrained on cluttered-hard/seen seed 1234"
-    assert names[12:15] == ["train GRPO-FT5 cluttered-hard seed 1234", "evaluate grpo-ft5 on cluttered-hard/seen seed 1234",
-                            "evaluate grpo-ft5 on cluttered-hard/unseen seed 1234"]
+    assert len(names) == 2 * 3 * 5  # per (family, seed): two pretrained evals, a run and two evals
+    assert names[:6] == ["evaluate pretrained on cluttered-hard/seen seed 1234",
+                         "evaluate pretrained on cluttered-hard/unseen seed 1234",
+                         "train GRPO-FT5 cluttered-hard seed 1234", "evaluate grpo-ft5 on cluttered-hard/seen seed 1234",
+                         "evaluate grpo-ft5 on cluttered-hard/unseen seed 1234",
+                         "evaluate pretrained on cluttered-hard/seen seed 42"]
+    assert names[15] == "evaluate pretrained on home/home-seen seed 1234"
 
 
 def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):

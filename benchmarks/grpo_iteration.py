@@ -6,6 +6,7 @@ groups per second (B envs x ticks, each group G candidates sampled, scored and o
 executed); update throughput is groups per second per epoch.
 
     python -m benchmarks.grpo_iteration --preset paper --episodes 32 --num-envs 16 --max-time 20   # GPU
+    python -m benchmarks.grpo_iteration --preset paper --policy jaxnav/pretrained/navdp_small   # the main result's run
     python -m benchmarks.grpo_iteration --preset tiny   # CPU smoke
 """
 from __future__ import annotations
@@ -24,6 +25,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=sorted(train.TRAIN_PRESETS), default="tiny")
     ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--policy", help="policy source (checkpoint, run dir, random:PRESET:SEED); default: "
+                                     "the preset's policy with random weights")
     ap.add_argument("--episodes", type=int)
     ap.add_argument("--num-envs", type=int)
     ap.add_argument("--max-time", type=float, help="episode timeout, s")
@@ -34,12 +37,13 @@ def main(argv=None):
     cfg = train.replace_nested(train.TRAIN_PRESETS[args.preset](), iterations=args.iterations, **overrides)
     with tempfile.TemporaryDirectory() as run_dir:
         t0 = time.perf_counter()
-        records = train.train(cfg, run_dir)
+        records = train.train(cfg, run_dir, policy=args.policy)
         total = time.perf_counter() - t0
     r = records[-1]
     c = cfg.collect
     epochs_groups = r["groups"] * cfg.grpo.epochs
-    lines = [f"### GRPO iteration, preset `{args.preset}` on {jax.devices()[0].device_kind} ({time.strftime('%Y-%m-%d')})",
+    policy = args.policy or f"random {cfg.policy}"
+    lines = [f"### GRPO iteration, preset `{args.preset}`, policy `{policy}` on {jax.devices()[0].device_kind} ({time.strftime('%Y-%m-%d')})",
              "", f"{c.episodes} episodes/iteration, {c.num_envs} envs, timeout {c.max_episode_time:g} s, G = "
              f"{train.policy_preset(cfg.policy).num_samples}, {cfg.grpo.freeze}, K' = {cfg.grpo.k_prime}; "
              f"figures of iteration {r['iteration']} (iteration 0 includes compilation; whole run {total:.0f} s).", "",

@@ -52,3 +52,12 @@ def test_trace_summary_sums_device_events_by_name(tmp_path):
     path = tmp_path / "perfetto_trace.json.gz"
     path.write_bytes(gzip.compress(json.dumps({"traceEvents": events}).encode()))
     assert eval_tick.summarize_trace(path) == [("gemm", 3.0, 1), ("fusion.1", 2.0, 2)]
+
+
+def test_grpo_iteration_benchmark_runs_a_given_policy(capsys):
+    from benchmarks import grpo_iteration
+    grpo_iteration.main(["--preset", "tiny", "--iterations", "1", "--policy", "random:tiny:3"])
+    out = capsys.readouterr().out
+    assert "policy `random:tiny:3`" in out
+    row = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert len(row) == 1 and float(row[0].split(" | ")[3]) > 0  # collect groups/s

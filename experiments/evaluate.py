@@ -10,7 +10,7 @@ import dataclasses
 import sys
 
 from checkpoints_port.torch_reader import CheckpointError
-from jaxnav import evaluate, train
+from jaxnav import evaluate, sampler, train
 
 
 def parse(argv=None):
@@ -23,6 +23,8 @@ def parse(argv=None):
     ap.add_argument("--episodes", type=int, default=8, help="episodes per scene")
     ap.add_argument("--max-time", type=float, default=120.0, help="episode timeout, s")
     ap.add_argument("--no-stop-rule", action="store_true")
+    ap.add_argument("--precision", default=evaluate.EvalConfig.precision, choices=sorted(sampler.PRECISIONS),
+                    help="the sampler's (the main result evaluates in bf16 on the GPU)")
     ap.add_argument("--out", default="eval")
     return ap.parse_args(argv)
 
@@ -32,7 +34,8 @@ def main(argv=None) -> int:
     specs = evaluate.SPLITS.get(args.scenes) or tuple(s for s in args.scenes.split(",") if s)
     seeds = [int(s) for s in args.seeds.split(",")]
     cfg = dataclasses.replace(evaluate.EvalConfig(), episodes_per_scene=args.episodes, max_episode_time=args.max_time,
-                              stop_threshold=None if args.no_stop_rule else evaluate.EvalConfig.stop_threshold)
+                              stop_threshold=None if args.no_stop_rule else evaluate.EvalConfig.stop_threshold,
+                              precision=args.precision)
     source = args.policy or f"random:{args.preset}:0"
     try:
         pcfg, params = train._base_policy(source)

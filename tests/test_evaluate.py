@@ -32,6 +32,15 @@ def test_cli_rejects_an_unreadable_policy(tmp_path):
         main(["--policy", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path)])
 
 
+def test_cli_evaluates_at_the_precision_asked_and_records_it(tmp_path):
+    import json
+    from experiments.evaluate import main
+    main(["--preset", "tiny", "--scenes", "cluttered-easy:0", "--episodes", "1", "--max-time", "0.3", "--seeds", "1",
+          "--precision", "bf16", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["precision"] == "bf16" and summary["episodes"] == 1
+
+
 SHIPPED_EPISODES_SHA256 = "ef6d084bad0864184371cea360e8f8286a6e3838b82f3532d6eebc6aa870ca99"
 
 

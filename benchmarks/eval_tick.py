@@ -71,7 +71,8 @@ def bench(policy: str, split: str, episodes: int, precision: str, ticks: int, tr
     noise = sampler.draw_noise(key, pcfg, n, pcfg.num_samples)
     sample = jax.jit(lambda p, o, z: sampler.sample(p, pcfg, policy_observation(o, pcfg), z, precision=precision))
     env_step = jax.jit(lambda s: jax.vmap(pg.step)(s, jnp.broadcast_to(AHEAD, (n, *AHEAD.shape))))
-    parts = {"tick": lambda: step(params, states, key), "sampler": lambda: sample(params, states.obs, noise),
+    every = jnp.arange(n)
+    parts = {"tick": lambda: step(params, states, key, every), "sampler": lambda: sample(params, states.obs, noise),
              "env step": lambda: env_step(states)}
     out = {"envs": n, "device": device.device_kind, **{k: _seconds(fn, ticks) for k, fn in parts.items()}}
     if trace:

@@ -25,6 +25,8 @@ def parse(argv=None):
     ap.add_argument("--no-stop-rule", action="store_true")
     ap.add_argument("--precision", default=evaluate.EvalConfig.precision, choices=sorted(sampler.PRECISIONS),
                     help="the sampler's (the main result evaluates in bf16 on the GPU)")
+    ap.add_argument("--min-batch", type=int, default=evaluate.EvalConfig.min_batch,
+                    help="smallest batch the running episodes are packed into as others end (>= envs: never)")
     ap.add_argument("--out", default="eval")
     return ap.parse_args(argv)
 
@@ -35,7 +37,7 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     cfg = dataclasses.replace(evaluate.EvalConfig(), episodes_per_scene=args.episodes, max_episode_time=args.max_time,
                               stop_threshold=None if args.no_stop_rule else evaluate.EvalConfig.stop_threshold,
-                              precision=args.precision)
+                              precision=args.precision, min_batch=args.min_batch)
     source = args.policy or f"random:{args.preset}:0"
     try:
         pcfg, params = train._base_policy(source)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import json
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,15 +59,19 @@ class EvalConfig:
     stop_threshold: float | None = -3.0  # NavDP's evaluation; None disables the stop rule
     pictures: int = 2  # episodes drawn as trajectory bundles
     precision: str = "float32"
+    min_batch: int = 32  # smallest batch the running episodes are packed into as others end (see run_episodes)
 
 
-def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env):
-    """Jitted ``step(params, states, key) -> (states, samples)``: sample, pick by NavDP's rule, act."""
+def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env, n: int):
+    """Jitted ``step(params, states, key, idx) -> (states, samples)`` for the envs ``idx`` of all
+    ``n``: sample (env i's noise is row i of one draw for all n, whichever batch it runs in), pick
+    by NavDP's rule, act."""
 
     @jax.jit
-    def step(params, states, key):
+    def step(params, states, key, idx):
         obs = states.obs
-        noise = sampler.draw_noise(key, policy_cfg, obs.goal.shape[0], policy_cfg.num_samples)
+        full = sampler.draw_noise(key, policy_cfg, n, policy_cfg.num_samples)
+        noise = sampler.Noise(full.init[idx], full.steps[:, idx])
         s = sampler.sample(params, policy_cfg, policy_observation(obs, policy_cfg), noise, precision=cfg.precision)
         if cfg.stop_threshold is None:
             chosen = jnp.take_along_axis(s.trajectories, s.best[:, None, None, None], axis=1)[:, 0]
@@ -93,11 +98,69 @@ def _setup(policy_cfg: PolicyConfig, specs: tuple[str, ...], cfg: EvalConfig):
     episodes = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), pools)
     pg = task.PointGoal(template, task.PointGoalConfig(max_time=cfg.max_episode_time))
     env = wrappers.VmapWrapper(pg)
-    return pg, scenes, episodes, jax.jit(env.reset), make_policy_step(policy_cfg, cfg, env)
+    return pg, scenes, episodes, jax.jit(env.reset), make_policy_step(policy_cfg, cfg, env, n)
+
+
+def batch_sizes(n: int, min_batch: int) -> list[int]:
+    """The batches an evaluation of n envs runs in: n, then the powers of two below n down to min_batch."""
+    sizes, b = [n], 1 << max(n - 1, 1).bit_length() - 1
+    while min_batch <= b < n:
+        sizes.append(b)
+        b //= 2
+    return sizes
+
+
+@jax.jit
+def _gather(full, idx):
+    return jax.tree.map(lambda x: x[idx], full)
+
+
+@jax.jit
+def _scatter(full, idx, part):
+    return jax.tree.map(lambda x, y: x.at[idx].set(y), full, part)
+
+
+class _Packer:
+    """Runs the step on the envs still going, packed into the smallest of ``batch_sizes`` that holds
+    them; each smaller batch's program is compiled in the background from the start. Done envs fill
+    the spare slots (a done env's step leaves it unchanged)."""
+
+    def __init__(self, step, params, states, key, sizes):
+        self.step, self.full, self.idx = step, states, np.arange(sizes[0])
+        self.live, self.sizes = states, sizes
+        self.pool = ThreadPoolExecutor(max_workers=2)
+        self.programs = {b: self.pool.submit(self._compile, params, states, key, b) for b in sizes[1:]}
+
+    def _compile(self, params, states, key, b):
+        return self.step.lower(params, _gather(states, np.arange(b)), key, np.arange(b)).compile()
+
+    def __call__(self, params, key):
+        b = len(self.idx)
+        run = self.step if b == self.sizes[0] else self.programs[b].result()
+        self.live, samples = run(params, self.live, key, self.idx)
+        return samples
+
+    def repack(self, done: np.ndarray) -> None:
+        """After a tick: the live envs into a smaller batch if they now fit one."""
+        running = int((~done).sum())
+        fits = [b for b in self.sizes if running <= b < len(self.idx)]
+        if not fits:
+            return
+        self.full = _scatter(self.full, self.idx, self.live)
+        all_done = np.asarray(self.full.done)
+        keep = np.flatnonzero(~all_done)
+        self.idx = np.sort(np.concatenate([keep, np.flatnonzero(all_done)[:min(fits) - len(keep)]]))
+        self.live = _gather(self.full, self.idx)
+
+    def result(self):
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        return _scatter(self.full, self.idx, self.live)
 
 
 def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed: int, out_dir=None):
-    """One episode per (scene, episode index); returns the per-episode records."""
+    """One episode per (scene, episode index); returns the per-episode records. As episodes end,
+    the rest run packed into smaller batches (``batch_sizes``; same noise per env, so the same
+    episodes up to floating-point effects of the batch size)."""
     n = len(specs) * cfg.episodes_per_scene
     pg, scenes, episodes, reset, step = _setup(policy_cfg, tuple(specs), cfg)
     k_reset, k_ticks = jax.random.split(jax.random.key(seed))
@@ -105,24 +168,27 @@ def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed:
     params = jax.device_put(params, device)
     states = jax.device_put(reset(jax.random.split(k_reset, n), scenes, episodes), device)
     max_ticks = int(round(cfg.max_episode_time / pg.cfg.tick))
-    paths, shots = [np.asarray(states.pose[:, :2])], []
+    packer = _Packer(step, params, states, jax.random.fold_in(k_ticks, 0), batch_sizes(n, cfg.min_batch))
+    shots = []
     for t in tqdm(range(max_ticks), desc=f"eval seed {seed}", leave=False):
-        obs = states.obs
-        states, s = step(params, states, jax.random.fold_in(k_ticks, t))
-        paths.append(np.asarray(states.pose[:, :2]))
+        obs = packer.live.obs
+        s = packer(params, jax.random.fold_in(k_ticks, t))
         if t in (0, max_ticks // 4) and out_dir is not None:
-            shots.append((t, jax.device_get((obs, s.trajectories, _candidate_rewards(s.actions, obs), states.pose))))
-        if bool(np.all(np.asarray(states.done))):
+            shots.append((t, jax.device_get((obs, s.trajectories, _candidate_rewards(s.actions, obs)))))
+        done = np.asarray(packer.live.done)
+        if done.all():
             break
+        packer.repack(done)
+    states = packer.result()
     m = jax.device_get(task.metrics(states, pg.cfg.tick))
     records = [{"scene": specs[i // cfg.episodes_per_scene], "episode": i % cfg.episodes_per_scene, "seed": seed,
                 **{k: float(v[i]) for k, v in m.items()}, "done": bool(states.done[i])} for i in range(n)]
     if out_dir is not None:
-        draw_bundles(out_dir, seed, shots[:cfg.pictures], jax.device_get(scenes), np.stack(paths, 1), episodes)
+        draw_bundles(out_dir, seed, shots[:cfg.pictures])
     return records
 
 
-def draw_bundles(out_dir, seed, shots, scenes, paths, episodes):
+def draw_bundles(out_dir, seed, shots):
     """Candidates over the camera image and top-down around the robot, coloured by reward."""
     import matplotlib
     matplotlib.use("Agg")
@@ -131,7 +197,7 @@ def draw_bundles(out_dir, seed, shots, scenes, paths, episodes):
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cam = reward.RewardConfig()
-    for t, (obs, traj, rewards, pose) in shots:
+    for t, (obs, traj, rewards) in shots:
         fig, (a_img, a_top) = plt.subplots(1, 2, figsize=(10, 4.5))
         i = 0
         a_img.imshow(np.asarray(obs.frames[i, -1]))

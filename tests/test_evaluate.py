@@ -26,6 +26,36 @@ def test_evaluate_writes_metrics_tables_and_pictures(tmp_path):
     assert list(tmp_path.glob("bundle_seed1_tick0.png"))
 
 
+def test_batch_sizes_halve_down_to_the_smallest_batch():
+    assert evaluate.batch_sizes(504, 32) == [504, 256, 128, 64, 32]
+    assert evaluate.batch_sizes(8, 32) == [8] and evaluate.batch_sizes(64, 32) == [64, 32]
+
+
+def test_packing_the_running_episodes_changes_no_episode(tmp_path, monkeypatch):
+    """Two of four episodes start next to their goal and end at once; the other two then run in a
+    batch of 2 and must end exactly as they do in the batch of 4 (same noise per env)."""
+    from mjx_envs.scene import episodes as ep
+    pairs = np.array(ep.read_pairs(evaluate.episodes_file("cluttered-hard:100"))[:4])
+    pairs[:2, 2:4] = pairs[:2, 0:2] + [0.3, 0.0]
+    spec = f"cluttered-hard:100?episodes={ep.write_pairs(tmp_path / 'four.npy', pairs)}"
+    params = init_params(tiny(), jax.random.key(0))
+    sizes = []
+    repack = evaluate._Packer.repack
+    monkeypatch.setattr(evaluate._Packer, "repack", lambda self, done: (repack(self, done), sizes.append(len(self.idx))))
+    runs = {}
+    for min_batch in (4, 1):
+        cfg = evaluate.EvalConfig(episodes_per_scene=4, max_episode_time=1.5, pictures=0, min_batch=min_batch)
+        sizes.clear()
+        runs[min_batch] = evaluate.run_episodes(params, tiny(), [spec], cfg, seed=3)
+        assert (max(sizes), min(sizes)) == ((4, 4) if min_batch == 4 else (4, 2))
+    packed, whole = runs[1], runs[4]
+    assert [r["success"] for r in whole[:2]] == [1.0, 1.0] and whole[2]["time"] > 1.0
+    for a, b in zip(packed, whole):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert a[k] == pytest.approx(b[k], abs=1e-4), k
+
+
 def test_cli_rejects_an_unreadable_policy(tmp_path):
     from experiments.evaluate import main
     with pytest.raises(SystemExit, match="cannot load policy"):

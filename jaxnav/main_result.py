@@ -154,18 +154,27 @@ def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | 
                       eval_dir(results, job))
 
 
+def eval_estimate(log: list[dict], job: Job) -> float:
+    """Seconds an evaluation is expected to take: 1.1 x the latest logged one of its family and
+    split (else of any), so that a change of the code's speed shows at once; 0 with none logged."""
+    evals = [r for r in log if r["kind"] == "eval" and r["done"]]
+    same = [r for r in evals if (r.get("family"), r.get("split")) == (job.family, job.split)]
+    latest = (same or evals)[-1:]
+    return 1.1 * latest[0]["seconds"] if latest else 0.0
+
+
 def run_pending(p: Protocol, results, runs, deadline: float | None = None) -> list[Job]:
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``); returns
-    the jobs completed. An evaluation starts only if the longest one logged so far
-    (``results/jobs.jsonl``) would end in time; a GRPO run stops between iterations and ends
+    the jobs completed. An evaluation starts only if its estimate (`eval_estimate`, from
+    ``results/jobs.jsonl``) would end in time; a GRPO run stops between iterations and ends
     the call when it does (its evaluations need it)."""
     log = Path(results) / "jobs.jsonl"
     completed = []
     for job in jobs(p):
         if done(p, job, results, runs):
             continue
-        longest = max([r["seconds"] for r in _json_lines(log) if r["kind"] == job.kind], default=0.0)
-        if deadline is not None and time.monotonic() + (longest if job.kind == "eval" else 0.0) > deadline:
+        need = eval_estimate(_json_lines(log), job) if job.kind == "eval" else 0.0
+        if deadline is not None and time.monotonic() + need > deadline:
             print(f"-- stopping before: {job} (too little time left)", flush=True)
             break
         print(f"-- {job}", flush=True)
@@ -173,7 +182,7 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None) -> li
         run_job(p, job, Path(results), Path(runs), deadline)
         log.parent.mkdir(parents=True, exist_ok=True)
         with log.open("a") as f:
-            f.write(json.dumps({"job": str(job), "kind": job.kind, "seconds": round(time.monotonic() - t0, 1),
+            f.write(json.dumps({"job": str(job), **dataclasses.asdict(job), "seconds": round(time.monotonic() - t0, 1),
                                 "done": done(p, job, results, runs)}) + "\n")
         if not done(p, job, results, runs):
             break

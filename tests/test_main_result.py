@@ -100,3 +100,16 @@ def test_a_diverged_run_is_recorded_and_the_protocol_goes_on(tmp_path, monkeypat
     assert "GRPO runs that diverged:" in text and "cluttered-easy seed 7: diverged after 0 iterations" in text
     # no checkpoint: the pretrained policy stands in, so the paired gain is exactly zero
     assert "SR +0.0 points, SPL +0.0 points, collisions / episode +0.00" in text
+
+
+def test_an_evaluation_is_expected_to_last_as_its_split_did_last():
+    job = main_result.Job("eval", "home", 42, "pretrained", "home-seen")
+    log = [{"kind": "eval", "family": "home", "split": "home-seen", "seconds": 400.0, "done": True},
+           {"kind": "eval", "family": "home", "split": "home-seen", "seconds": 300.0, "done": True},
+           {"kind": "eval", "family": "cluttered-hard", "split": "seen", "seconds": 100.0, "done": True},
+           {"kind": "eval", "family": "home", "split": "home-seen", "seconds": 30.0, "done": False},
+           {"kind": "train", "family": "home", "split": "", "seconds": 900.0, "done": True}]
+    assert main_result.eval_estimate(log, job) == pytest.approx(330.0)  # the latest finished one of its split
+    other = main_result.Job("eval", "home", 42, "pretrained", "home-unseen")
+    assert main_result.eval_estimate(log, other) == pytest.approx(110.0)  # none of its split: the latest of any
+    assert main_result.eval_estimate([], other) == 0.0

@@ -1,10 +1,10 @@
 """Where an evaluation tick goes: the policy (sampler) vs the environment, at the main result's batch.
 
     python -m benchmarks.eval_tick                                   # shipped navdp_small, seen split, bf16
-    python -m benchmarks.eval_tick --policy random:tiny:0 --episodes 2 --ticks 2   # smoke
+    python -m benchmarks.eval_tick --policy random:tiny:0 --scenes cluttered-easy:0 --episodes 2 --ticks 2  # smoke
     python -m benchmarks.eval_tick --trace $OUT/trace     # + a profiler trace of 2 whole ticks (Perfetto JSON)
 
-Builds the envs of one evaluation split exactly as ``jaxnav.evaluate`` does (one env per
+Builds the envs of an evaluation split (or of given scene specs) exactly as ``jaxnav.evaluate`` does (one env per
 episode, ``episodes`` per scene), then times, each compiled alone and run ``ticks`` times:
 the whole tick (sample, NavDP's pick with the stop rule, env step), the sampler alone on the
 tick's observation, and the env step alone with a fixed trajectory. ``--trace DIR`` then records
@@ -58,10 +58,10 @@ def summarize_trace(path, top: int = 25) -> list[tuple[str, float, int]]:
     return [(name, ms, count[name]) for name, ms in total.most_common(top)]
 
 
-def bench(policy: str, split: str, episodes: int, precision: str, ticks: int, trace: str | None = None) -> dict:
+def bench(policy: str, scenes: str, episodes: int, precision: str, ticks: int, trace: str | None = None) -> dict:
     pcfg, params = train._base_policy(policy)
     cfg = dataclasses.replace(evaluate.EvalConfig(), episodes_per_scene=episodes, precision=precision, pictures=0)
-    specs = evaluate.SPLITS[split]
+    specs = evaluate.SPLITS.get(scenes) or tuple(scenes.split(","))
     pg, scenes, pools, reset, step = evaluate._setup(pcfg, tuple(specs), cfg)
     n = len(specs) * episodes
     device = jax.devices()[0]
@@ -85,7 +85,7 @@ def bench(policy: str, split: str, episodes: int, precision: str, ticks: int, tr
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", help="default: the shipped navdp_small")
-    ap.add_argument("--split", default="seen", choices=sorted(evaluate.SPLITS))
+    ap.add_argument("--scenes", default="seen", help=f"a split ({', '.join(sorted(evaluate.SPLITS))}) or scene specs")
     ap.add_argument("--episodes", type=int, default=evaluate.SPLIT_EPISODES["seen"], help="per scene")
     ap.add_argument("--precisions", default="bf16")
     ap.add_argument("--ticks", type=int, default=10)
@@ -95,7 +95,7 @@ def main(argv=None):
     print("| envs | precision | part | first call s | ms / tick | env ticks/s | device |")
     print("|---|---|---|---|---|---|---|")
     for i, precision in enumerate(args.precisions.split(",")):
-        r = bench(policy, args.split, args.episodes, precision, args.ticks, args.trace if i == 0 else None)
+        r = bench(policy, args.scenes, args.episodes, precision, args.ticks, args.trace if i == 0 else None)
         for part in ("tick", "sampler", "env step"):
             first, median = r[part]
             print(f"| {r['envs']} | {precision} | {part} | {first:.1f} | {1e3 * median:.1f} | "

@@ -33,8 +33,9 @@ def test_a_pytorch_baseline_past_its_time_is_reported_missing(capsys):
 
 def test_eval_tick_benchmark_times_the_tick_and_its_parts(capsys):
     from benchmarks import eval_tick
-    eval_tick.main(["--policy", "random:tiny:0", "--episodes", "1", "--ticks", "1", "--precisions", "float32"])
-    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 8 |")]
+    eval_tick.main(["--policy", "random:tiny:0", "--scenes", "cluttered-easy:0", "--episodes", "2", "--ticks", "1",
+                    "--precisions", "float32"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 2 |")]
     assert [r.split(" | ")[2] for r in rows] == ["tick", "sampler", "env step"]
     assert all(float(r.split(" | ")[4]) > 0 for r in rows)
 
@@ -54,10 +55,18 @@ def test_trace_summary_sums_device_events_by_name(tmp_path):
     assert eval_tick.summarize_trace(path) == [("gemm", 3.0, 1), ("fusion.1", 2.0, 2)]
 
 
-def test_grpo_iteration_benchmark_runs_a_given_policy(capsys):
+def test_grpo_iteration_benchmark_trains_the_given_policy_and_reports_the_last_iteration(capsys, monkeypatch):
     from benchmarks import grpo_iteration
-    grpo_iteration.main(["--preset", "tiny", "--iterations", "1", "--policy", "random:tiny:3"])
+    from jaxnav import train
+    calls = []
+
+    def fake_train(cfg, run_dir, policy=None):
+        calls.append((cfg.iterations, policy))
+        return [{"iteration": i, "groups": 64, "ticks": 4, "collect_time_s": 2.0, "update_time_s": 4.0}
+                for i in range(cfg.iterations)]
+
+    monkeypatch.setattr(train, "train", fake_train)
+    grpo_iteration.main(["--preset", "tiny", "--iterations", "3", "--policy", "random:tiny:3"])
     out = capsys.readouterr().out
-    assert "policy `random:tiny:3`" in out
-    row = [line for line in out.splitlines() if line.startswith("| ") and line[2].isdigit()]
-    assert len(row) == 1 and float(row[0].split(" | ")[3]) > 0  # collect groups/s
+    assert calls == [(3, "random:tiny:3")] and "policy `random:tiny:3`" in out and "figures of iteration 2" in out
+    assert "| 64 | 4 | 2.0 | 32.0 | 4.0 | 32.0 |" in out  # 64 groups in 2 s; 2 epochs x 64 groups in 4 s

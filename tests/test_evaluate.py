@@ -16,7 +16,7 @@ def test_evaluate_writes_metrics_tables_and_pictures(tmp_path):
     summary = evaluate.evaluate(params, tiny(), ("cluttered-easy:0",), [1, 2], cfg, tmp_path)
     *_, step = evaluate._setup(tiny(), ("cluttered-easy:0",), cfg)
     assert step._cache_size() == 1  # one compilation for every tick of both seeds
-    assert summary["episodes"] == 4 and set(summary["per_seed"]) == {1, 2}
+    assert summary["episodes"] == 4 and set(summary["per_seed"]) == {1, 2} and summary["precision"] == "float32"
     for m in summary["per_seed"].values():
         assert 0.0 <= m["success_rate"] <= 1.0 and 0.0 <= m["spl"] <= m["success_rate"] + 1e-9
         assert m["collisions_per_episode"] >= 0.0
@@ -62,13 +62,15 @@ def test_cli_rejects_an_unreadable_policy(tmp_path):
         main(["--policy", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path)])
 
 
-def test_cli_evaluates_at_the_precision_asked_and_records_it(tmp_path):
-    import json
+def test_cli_passes_precision_and_packing_to_the_evaluation(tmp_path, monkeypatch):
     from experiments.evaluate import main
-    main(["--preset", "tiny", "--scenes", "cluttered-easy:0", "--episodes", "1", "--max-time", "0.3", "--seeds", "1",
-          "--precision", "bf16", "--out", str(tmp_path)])
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["precision"] == "bf16" and summary["episodes"] == 1
+    seen = {}
+    monkeypatch.setattr(evaluate, "evaluate", lambda params, pcfg, specs, seeds, cfg, out: seen.update(cfg=cfg) or
+                        {"per_seed": {}, "mean": dict.fromkeys(("success_rate", "spl", "collisions_per_episode",
+                                                                "collision_episode_fraction"), 0.0), "episodes": 0})
+    main(["--preset", "tiny", "--scenes", "cluttered-easy:0", "--precision", "bf16", "--min-batch", "8",
+          "--out", str(tmp_path)])
+    assert (seen["cfg"].precision, seen["cfg"].min_batch) == ("bf16", 8)
 
 
 SHIPPED_EPISODES_SHA256 = "ef6d084bad0864184371cea360e8f8286a6e3838b82f3532d6eebc6aa870ca99"

@@ -10,10 +10,10 @@ critic, with the stop rule of NavDP's evaluation).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -52,7 +52,7 @@ def write_split_episodes(out_dir=EPISODES_DIR) -> list[Path]:
 SPLITS = {name: tuple(f"{s}?episodes={episodes_file(s)}" for s in scenes) for name, scenes in SPLIT_SCENES.items()}
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class EvalConfig:
     episodes_per_scene: int = 8
     max_episode_time: float = 120.0
@@ -89,9 +89,14 @@ def _candidate_rewards(actions, obs):
                                      reward.RewardConfig())
 
 
-@functools.lru_cache(maxsize=8)
 def _setup(policy_cfg: PolicyConfig, specs: tuple[str, ...], cfg: EvalConfig):
-    """Envs (one per episode), their scenes and episodes, and the jitted reset and policy step."""
+    """Envs (one per episode), their scenes and episodes, and the jitted reset and policy step
+    (shared by configs that differ only in what the step does not use)."""
+    return _cached_setup(policy_cfg, specs, dataclasses.replace(cfg, pictures=0, min_batch=0))
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_setup(policy_cfg: PolicyConfig, specs: tuple[str, ...], cfg: EvalConfig):
     n = len(specs) * cfg.episodes_per_scene
     scene_batch, pools, template = env_scenes(specs, len(specs), cfg.episodes_per_scene)
     scenes = jax.tree.map(lambda x: np.repeat(x, cfg.episodes_per_scene, axis=0), scene_batch)

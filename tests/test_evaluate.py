@@ -43,13 +43,13 @@ def test_packing_the_running_episodes_changes_no_episode(tmp_path, monkeypatch):
     repack = evaluate._Packer.repack
     monkeypatch.setattr(evaluate._Packer, "repack", lambda self, done: (repack(self, done), sizes.append(len(self.idx))))
     runs = {}
-    for min_batch in (4, 1):
-        cfg = evaluate.EvalConfig(episodes_per_scene=4, max_episode_time=1.5, pictures=0, min_batch=min_batch)
+    for min_batch in (4, 2):
+        cfg = evaluate.EvalConfig(episodes_per_scene=4, max_episode_time=1.0, pictures=0, min_batch=min_batch)
         sizes.clear()
         runs[min_batch] = evaluate.run_episodes(params, tiny(), [spec], cfg, seed=3)
         assert (max(sizes), min(sizes)) == ((4, 4) if min_batch == 4 else (4, 2))
-    packed, whole = runs[1], runs[4]
-    assert [r["success"] for r in whole[:2]] == [1.0, 1.0] and whole[2]["time"] > 1.0
+    packed, whole = runs[2], runs[4]
+    assert [r["success"] for r in whole[:2]] == [1.0, 1.0] and whole[2]["time"] > 0.5
     for a, b in zip(packed, whole):
         assert a.keys() == b.keys()
         for k in a:

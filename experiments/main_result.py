@@ -23,6 +23,7 @@ def parse(argv=None):
     ap.add_argument("--results", default=str(ROOT / "results"), help="per-episode JSON (kept in the repo)")
     ap.add_argument("--runs", default=str(ROOT.parent / "runs" / "main"), help="GRPO run directories (checkpoints; not kept)")
     ap.add_argument("--max-minutes", type=float, help="run: start no job after this, stop GRPO between iterations")
+    ap.add_argument("--max-jobs", type=int, help="run: stop after completing this many jobs")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
     return ap.parse_args(argv)
 
@@ -32,7 +33,7 @@ def main(argv=None) -> int:
     protocol = main_result.Protocol(policy=args.policy or str(pretrained.path("navdp_small")))
     if args.command == "run":
         deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
-        finished = main_result.run_pending(protocol, args.results, args.runs, deadline)
+        finished = main_result.run_pending(protocol, args.results, args.runs, deadline, args.max_jobs)
         print(f"{len(finished)} job(s) completed this call")
     if args.command in ("run", "status"):
         for job in main_result.jobs(protocol):

@@ -163,9 +163,10 @@ def eval_estimate(log: list[dict], job: Job) -> float:
     return 1.1 * latest[0]["seconds"] if latest else 0.0
 
 
-def run_pending(p: Protocol, results, runs, deadline: float | None = None) -> list[Job]:
-    """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``); returns
-    the jobs completed. An evaluation starts only if its estimate (`eval_estimate`, from
+def run_pending(p: Protocol, results, runs, deadline: float | None = None,
+                max_jobs: int | None = None) -> list[Job]:
+    """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``) or
+    ``max_jobs`` have completed; returns the jobs completed. An evaluation starts only if its estimate (`eval_estimate`, from
     ``results/jobs.jsonl``) would end in time; a GRPO run stops between iterations and ends
     the call when it does (its evaluations need it)."""
     log = Path(results) / "jobs.jsonl"
@@ -173,6 +174,8 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None) -> li
     for job in jobs(p):
         if done(p, job, results, runs):
             continue
+        if max_jobs is not None and len(completed) >= max_jobs:
+            break
         need = eval_estimate(_json_lines(log), job) if job.kind == "eval" else 0.0
         if deadline is not None and time.monotonic() + need > deadline:
             print(f"-- stopping before: {job} (too little time left)", flush=True)

@@ -27,8 +27,9 @@ def test_job_order_and_count():
 def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     results, runs = tmp_path / "results", tmp_path / "runs"
     assert main_result.run_pending(TINY, results, runs, deadline=time.monotonic() - 1) == []  # no time: nothing
+    assert [j.kind for j in main_result.run_pending(TINY, results, runs, max_jobs=1)] == ["eval"]
     done = main_result.run_pending(TINY, results, runs)
-    assert [j.kind for j in done] == ["eval", "eval", "train", "eval", "eval"]
+    assert [j.kind for j in done] == ["eval", "train", "eval", "eval"]
     assert main_result.run_pending(TINY, results, runs) == []  # all done: nothing runs again
     records = json.loads((main_result.eval_dir(results, done[-1]) / "episodes.json").read_text())
     assert len(records) == 2 and {r["seed"] for r in records} == {7}

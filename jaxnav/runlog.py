@@ -27,7 +27,7 @@ class MetricsLog:
                 self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
 
     def write(self, record: dict, step: int) -> None:
-        record = {k: _plain(v) for k, v in record.items()}
+        record = plain_record(record)
         with self.path.open("a") as f:
             f.write(json.dumps(record) + "\n")
             f.flush()
@@ -39,9 +39,14 @@ class MetricsLog:
             self._tb.flush()
 
     def read(self) -> list[dict]:
-        if not self.path.exists():
-            return []
-        return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+        """The complete records (a last line cut short by a killed write is skipped)."""
+        out = []
+        for line in self.path.read_text().splitlines() if self.path.exists() else []:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return out
 
     def truncate(self, keep) -> None:
         """Keep only the records for which ``keep(record)`` holds (used when resuming)."""
@@ -53,6 +58,11 @@ class MetricsLog:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+
+
+def plain_record(record: dict) -> dict:
+    """``record`` with numpy scalars as Python numbers and non-finite floats as strings (JSON-safe)."""
+    return {k: _plain(v) for k, v in record.items()}
 
 
 def _plain(v):
@@ -86,21 +96,38 @@ def plot_metrics(records: list[dict], keys: list[str], out_png, x: str = "iterat
     os.replace(tmp, out_png)
 
 
-class WindowedBest:
-    """Tracks the best score smoothed over the last ``window`` evaluations."""
+class CentredBest:
+    """The best of a sequence of scored items by a centred moving average of ``window`` scores.
+
+    Item i is credited with the mean of scores i - h .. i + h (h = window // 2, cut at the ends),
+    so a score is judged with its neighbours on both sides: a poor newest score never wins because
+    older low scores left a trailing window. An item is decided once its h right-hand neighbours are
+    in (or at `finish`), so only the last h + 1 items are held.
+    """
 
     def __init__(self, window: int = 5):
-        self.history = deque(maxlen=window)
-        self.best = -math.inf
+        self.half = window // 2
+        self.scores: list[float] = []
+        self._pending = deque(maxlen=self.half + 1)  # items not yet decided, oldest first
+        self.best, self.best_index, self.best_item = -math.inf, None, None
 
-    def update(self, score: float) -> bool:
-        """Add a score; True when the smoothed score is a new best."""
-        self.history.append(float(score))
-        smoothed = float(np.mean(self.history))
+    def add(self, score: float, item) -> None:
+        self.scores.append(float(score))
+        self._pending.append(item)
+        if len(self.scores) > self.half:
+            self._decide(len(self.scores) - 1 - self.half)
+
+    def finish(self):
+        """Decide the last items (their windows cut at the end); returns the best item."""
+        for i in range(max(0, len(self.scores) - self.half), len(self.scores)):
+            self._decide(i)
+        return self.best_item
+
+    def _decide(self, i: int) -> None:
+        item = self._pending[i - (len(self.scores) - len(self._pending))]
+        smoothed = float(np.mean(self.scores[max(0, i - self.half):i + self.half + 1]))
         if smoothed > self.best:
-            self.best = smoothed
-            return True
-        return False
+            self.best, self.best_index, self.best_item = smoothed, i, item
 
 
 class Checkpoints:

@@ -15,9 +15,11 @@ source: the frozen parameters are rebuilt from it, never duplicated per checkpoi
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import json
 import math
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -33,7 +35,7 @@ from jaxnav.buffer import GroupBuffer
 from jaxnav.collect import Collector, CollectConfig
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
 from jaxnav.grpo import GRPOConfig
-from jaxnav.runlog import Checkpoints, MetricsLog, WindowedBest, plot_metrics
+from jaxnav.runlog import CentredBest, Checkpoints, MetricsLog, plain_record, plot_metrics
 from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
 
 PLOT_KEYS = ["mean_reward", "success_rate", "best_score", "loss", "approx_kl", "clip_fraction", "zero_spread_fraction"]
@@ -128,8 +130,10 @@ class Trainer:
         self.log = MetricsLog(self.run_dir)
         self.best_tree = jax.device_get(_trainable_tree(self.state))
         self.start = 0
-        (self.run_dir / "run.json").write_text(json.dumps(
-            {"train": to_dict(cfg), "policy_config": to_dict(policy_cfg), "policy_source": policy_source}, indent=1))
+        tmp = self.run_dir / "run.json.tmp"
+        tmp.write_text(json.dumps({"train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
+                                   "policy_source": policy_source, "policy_digest": policy_digest(params)}, indent=1))
+        os.replace(tmp, self.run_dir / "run.json")
 
     # -- resume ----------------------------------------------------------------------------
     def resume(self) -> bool:
@@ -145,6 +149,8 @@ class Trainer:
             self.ckpt.save_best(it, self.best_tree, meta)
         self.start = it + 1
         self.log.truncate(lambda r: r.get("iteration", -1) <= it)
+        if "record" in meta and not any(r.get("iteration") == it for r in self.log.read()):
+            self.log.write(meta["record"], it)  # killed after the checkpoint, before the log line
         return True
 
     def _set_state(self, tree) -> None:
@@ -168,18 +174,19 @@ class Trainer:
 
     def _update(self, it: int, keys) -> dict:
         """E epochs of updates; every U minibatches the params are scored on fixed buffer
-        observations. The window restarts each iteration (new observations, new scale) with the
-        starting params' score, so an iteration ends on the best of its own candidates."""
+        observations. The scores restart each iteration (new observations, new scale) with the
+        starting params', and the iteration ends on the best by the centred moving average
+        (`CentredBest`) of its own scores."""
         cfg = self.cfg
         eval_groups = self.buffer.get(np.arange(min(cfg.eval_groups, len(self.buffer))))
         per_epoch = self.buffer.num_minibatches(cfg.grpo.minibatch_groups)
         total = _round_up(per_epoch * cfg.grpo.epochs, cfg.eval_every)
         batches = itertools.islice(self.buffer.sample_minibatches(
             keys["update"], cfg.grpo.minibatch_groups, -(-total // per_epoch)), total)
-        best, t0 = WindowedBest(cfg.best_window), time.perf_counter()
+        best, t0 = CentredBest(cfg.best_window), time.perf_counter()
         start_score = self._score(eval_groups, keys["score"])
-        best.update(start_score)
-        history, scores, best_at = [], [], 0
+        best.add(start_score, jax.device_get(_trainable_tree(self.state)))
+        history = []
         with tqdm(total=total, desc=f"iter {it} update", leave=False) as bar:
             for chunk in _chunks(batches, cfg.eval_every):
                 self.state, metrics = self.update(self.state, _stack(chunk), keys["update"])
@@ -189,24 +196,25 @@ class Trainer:
                 except FloatingPointError as e:
                     raise TrainingDiverged(f"iteration {it}: {e}") from e
                 history.append(metrics)
-                scores.append(self._score(eval_groups, keys["score"]))
-                if best.update(scores[-1]):
-                    self.best_tree, best_at = jax.device_get(_trainable_tree(self.state)), len(scores)
+                best.add(self._score(eval_groups, keys["score"]), jax.device_get(_trainable_tree(self.state)))
                 bar.update(len(chunk))
+        self.best_tree = best.finish()
         merged = {k: np.concatenate([np.atleast_1d(h[k]) for h in history]) for k in history[0]}
         return {k: float(np.mean(v)) for k, v in merged.items() if k != "finite"} | {
-            "start_score": start_score, "scores": scores, "best_score": best.best, "best_at": best_at,
-            "update_time_s": time.perf_counter() - t0,
+            "start_score": start_score, "scores": best.scores[1:], "best_score": best.best,
+            "best_at": best.best_index, "update_time_s": time.perf_counter() - t0,
             "ratio_first": float(np.atleast_1d(history[0]["ratio_mean"])[0])}
 
     def iteration(self, it: int) -> dict:
         keys, t0 = _keys(self.cfg.seed, it), time.perf_counter()
         record = {"iteration": it} | self._collect(it, keys) | self._update(it, keys)
         self._set_state(self.best_tree)  # the next iteration starts from the best
-        meta = {"iteration": it, "best_score": record["best_score"], "best_at": record["best_at"]}
+        record["iteration_s"] = time.perf_counter() - t0
+        # the record rides in the checkpoint too, so a kill before the log line loses nothing
+        meta = {"iteration": it, "best_score": record["best_score"], "best_at": record["best_at"],
+                "record": plain_record(record)}
         self.ckpt.save(it, self.best_tree, meta)
         self.ckpt.save_best(it, self.best_tree, meta)
-        record["iteration_s"] = time.perf_counter() - t0
         self.log.write(record, it)
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record
@@ -302,8 +310,14 @@ def trainable_count(cfg: TrainConfig) -> int:
 def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = False,
           deadline: float | None = None) -> list[dict]:
     """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run
-    (with ``deadline``, see `Trainer.run`)."""
+    (with ``deadline``, see `Trainer.run`). A resumed run starts from its own policy unless
+    ``policy`` is given, which must hold the same parameters (`check_resumable`)."""
+    run = _resumable_run(run_dir) if resume else None
+    if run is not None and policy is None:
+        policy = run["policy_source"]
     pcfg, params, source = initial_policy(cfg, policy)
+    if run is not None:
+        check_resumable(run, cfg, source, params, run_dir)
     trainer = Trainer(cfg, run_dir, params, pcfg, source)
     try:
         if resume and not trainer.resume():
@@ -311,6 +325,36 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
         return trainer.run(deadline)
     finally:
         trainer.close()
+
+
+def _resumable_run(run_dir) -> dict | None:
+    """``run.json`` of a run that has checkpoints (None otherwise)."""
+    run_file = Path(run_dir) / "run.json"
+    has_ckpt = any(p.name.isdigit() for p in (Path(run_dir) / "checkpoints").glob("*"))
+    return json.loads(run_file.read_text()) if run_file.exists() and has_ckpt else None
+
+
+def check_resumable(run: dict, cfg: TrainConfig, source: str, params, run_dir) -> None:
+    """ValueError unless the policy is the run's own (same source, or same parameters found
+    elsewhere: `policy_digest`) and ``cfg`` its settings in all but ``iterations`` (a run may be extended)."""
+    theirs, mine = run["train"], json.loads(json.dumps(to_dict(cfg)))
+    differ = sorted(k for k in theirs.keys() | mine.keys() if k != "iterations" and theirs.get(k) != mine.get(k))
+    if differ:
+        raise ValueError(f"cannot resume {run_dir}: its settings differ in {', '.join(differ)} "
+                         f"(resume with the preset and overrides it was started with)")
+    if source != run["policy_source"] and policy_digest(params) != run.get("policy_digest"):
+        raise ValueError(f"cannot resume {run_dir}: it was started from other parameters "
+                         f"({run['policy_source']!r}); leave the policy out to resume with its own")
+
+
+def policy_digest(params) -> str:
+    """SHA-256 of the parameters' paths, dtypes and values (identifies a policy wherever it lies)."""
+    h = hashlib.sha256()
+    for path, leaf in sorted(jax.tree_util.tree_flatten_with_path(params)[0], key=lambda x: jax.tree_util.keystr(x[0])):
+        a = np.asarray(leaf)
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 def replace_nested(cfg, **overrides):

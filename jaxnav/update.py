@@ -74,7 +74,7 @@ def create_train_state(params, cfg: GRPOConfig, preset: str | int | None = None,
     The state holds copies, so donating it to `make_update`'s function leaves ``params`` alive.
     """
     params = jax.tree.map(jnp.copy, params)
-    trainable, frozen = freeze.partition(params, freeze.trainable_mask(params, preset or cfg.freeze))
+    trainable, frozen = freeze.partition(params, freeze.trainable_mask(params, cfg.freeze if preset is None else preset))
     state = TrainState(trainable=trainable, frozen=frozen, opt_state=freeze.make_optimizer(cfg).init(trainable),
                        step=jnp.zeros((), jnp.int32),
                        reference=jax.tree.map(jnp.copy, trainable) if cfg.kl_beta > 0 else None)

@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from jaxnav.runlog import MetricsLog
+from jaxnav.runlog import CentredBest, MetricsLog
 
 
 def test_metrics_log_round_trip_and_truncate(tmp_path):
@@ -22,3 +22,23 @@ def test_missing_tensorboardx_warns_and_still_writes_jsonl(tmp_path, monkeypatch
     log.write({"step": 1, "loss": 2.0}, 1)
     log.close()
     assert log.read() == [{"step": 1, "loss": 2.0}] and not (tmp_path / "tb").exists()
+
+
+def test_a_record_cut_short_by_a_killed_write_is_skipped(tmp_path):
+    log = MetricsLog(tmp_path, tensorboard=False)
+    log.write({"iteration": 0}, 0)
+    with log.path.open("a") as f:
+        f.write('{"iteration": 1, "mean_')
+    assert log.read() == [{"iteration": 0}]
+
+
+def test_centred_best_credits_each_item_with_its_neighbours_on_both_sides():
+    """Window 5: item i gets the mean of scores i-2..i+2, cut at the ends (hand-computed)."""
+    best = CentredBest(5)
+    for i, s in enumerate([0, 5, 5, 5, 5, 1]):
+        best.add(s, f"params{i}")
+    # means: 10/3, 15/4, 20/5, 21/5, 16/4, 11/3; a trailing mean would have credited the last (4.2)
+    assert best.finish() == "params3" and best.best_index == 3 and best.best == pytest.approx(4.2)
+    short = CentredBest(5)
+    short.add(2.0, "only")
+    assert short.finish() == "only" and short.best == 2.0

@@ -52,6 +52,7 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
     ckpt = Checkpoints(tmp_path)
     assert ckpt.best_step() is None
     ckpt.close()
+    (tmp_path / "metrics.jsonl").write_text("")  # ... or killed after the checkpoints, before the log line
     resumed = train.train(cfg, tmp_path, resume=True)
     assert [r["iteration"] for r in resumed] == [1]
     assert resumed[0]["mean_reward"] == pytest.approx(records[1]["mean_reward"], rel=1e-5)
@@ -60,8 +61,9 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
     assert step_a == step_b == 1
     for a, b in zip(jax.tree.leaves(tree_a), jax.tree.leaves(tree_b)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
-    assert [json.loads(l)["iteration"] for l in lines] == [0, 1]
+    lines = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [l["iteration"] for l in lines] == [0, 1]  # iteration 0's record came back from its checkpoint
+    assert lines[0]["mean_reward"] == pytest.approx(records[0]["mean_reward"], rel=1e-6)
     assert sorted(p.name for p in (tmp_path / "best").iterdir() if p.name.isdigit()) == ["1"]
     pcfg, best = train.load_run_policy(tmp_path)
     pcfg, best_a = train.load_run_policy(run_dir)
@@ -70,14 +72,26 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
 
 
 def test_each_iteration_keeps_the_best_of_its_own_window(tiny_run):
-    """The window restarts every iteration with the starting params' score (hand-smoothed here)."""
+    """The scores restart every iteration with the starting params' score; each is smoothed with
+    its neighbours on both sides (hand-smoothed here)."""
     _, records = tiny_run
-    window = train.tiny().best_window
+    half = train.tiny().best_window // 2
     for r in records:
         seq = [r["start_score"]] + r["scores"]
-        smoothed = [np.mean(seq[max(0, i + 1 - window):i + 1]) for i in range(len(seq))]
+        smoothed = [np.mean(seq[max(0, i - half):i + half + 1]) for i in range(len(seq))]
         assert r["best_score"] == pytest.approx(max(smoothed), rel=1e-6)
         assert r["best_at"] == int(np.argmax(smoothed))
+
+
+def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
+    run_dir, _ = tiny_run
+    for part in ("run.json", "checkpoints"):
+        src, dst = run_dir / part, tmp_path / part
+        shutil.copytree(src, dst) if src.is_dir() else shutil.copy(src, dst)
+    with pytest.raises(ValueError, match="settings differ in seed"):
+        train.train(dataclasses.replace(train.tiny(), seed=5), tmp_path, resume=True)
+    with pytest.raises(ValueError, match="started from other parameters"):
+        train.train(train.tiny(), tmp_path, policy="random:tiny:1", resume=True)
 
 
 def test_non_finite_reward_stops_with_a_clear_error(tmp_path):

@@ -123,3 +123,9 @@ def test_nan_is_reported_and_skipped(setup):
     with pytest.raises(FloatingPointError, match="minibatch 1 of 4.*loss"):
         update.check_finite(m)
     update.check_finite(jax.tree.map(lambda x: x[:1], m))
+
+
+def test_preset_zero_trains_the_action_head_only(setup):
+    params = setup[0]
+    trainable = update.create_train_state(params, GCFG, preset=0).trainable
+    assert set(trainable) == {"action_head"}

@@ -52,7 +52,7 @@ class TrainConfig:
     update: UpdateConfig = field(default_factory=UpdateConfig)
     reward: reward.RewardConfig = field(default_factory=reward.RewardConfig)
     eval_every: int = 4  # U: minibatches between best-checkpoint scores
-    eval_groups: int = 64  # fixed buffer observations scored
+    eval_groups: int = 64  # buffer observations scored (fixed per iteration, spread over the buffer)
     best_window: int = 5  # scores smoothed over this many evaluations
     seed: int = 0
 
@@ -178,7 +178,7 @@ class Trainer:
         starting params', and the iteration ends on the best by the centred moving average
         (`CentredBest`) of its own scores."""
         cfg = self.cfg
-        eval_groups = self.buffer.get(np.arange(min(cfg.eval_groups, len(self.buffer))))
+        eval_groups = self.buffer.get(_spread(len(self.buffer), cfg.eval_groups))
         per_epoch = self.buffer.num_minibatches(cfg.grpo.minibatch_groups)
         total = _round_up(per_epoch * cfg.grpo.epochs, cfg.eval_every)
         batches = itertools.islice(self.buffer.sample_minibatches(
@@ -243,6 +243,12 @@ def _round_up(n: int, k: int) -> int:
     """Minibatches per iteration: E epochs' worth, rounded up to whole chunks of U so every
     update call has the same shape (one compilation); the extra ones come from further epochs."""
     return -(-n // k) * k
+
+
+def _spread(n: int, k: int) -> np.ndarray:
+    """``min(n, k)`` indices spread evenly over 0..n-1 (the scored observations cover the whole
+    buffer: every episode stage, not only the first ticks of the oldest episodes)."""
+    return np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(np.int64))
 
 
 def _chunks(iterator, n: int):

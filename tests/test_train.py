@@ -83,6 +83,10 @@ def test_each_iteration_keeps_the_best_of_its_own_window(tiny_run):
         assert r["best_at"] == int(np.argmax(smoothed))
 
 
+def test_scored_observations_are_spread_over_the_buffer():
+    assert train._spread(10, 4).tolist() == [0, 3, 6, 9] and train._spread(3, 64).tolist() == [0, 1, 2]
+
+
 def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
     run_dir, _ = tiny_run
     for part in ("run.json", "checkpoints"):

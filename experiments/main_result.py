@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxnav import main_result, pretrained
+from jaxnav import main_result
 
 ROOT = Path(__file__).resolve().parent
 
@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parent
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("command", choices=["run", "status", "table"])
-    ap.add_argument("--policy", help="pretrained policy (default: the shipped navdp_small)")
+    ap.add_argument("--policy", help="pretrained policy source (default pretrained:navdp_small, the shipped one: "
+                    "recorded by name, so runs carried to another machine still find it)")
     ap.add_argument("--results", default=str(ROOT / "results"), help="per-episode JSON (kept in the repo)")
     ap.add_argument("--runs", default=str(ROOT.parent / "runs" / "main"), help="GRPO run directories (checkpoints; not kept)")
     ap.add_argument("--max-minutes", type=float, help="run: start no job after this, stop GRPO between iterations")
@@ -30,7 +31,7 @@ def parse(argv=None):
 
 def main(argv=None) -> int:
     args = parse(argv)
-    protocol = main_result.Protocol(policy=args.policy or str(pretrained.path("navdp_small")))
+    protocol = main_result.Protocol(policy=args.policy or "pretrained:navdp_small")
     if args.command == "run":
         deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
         finished = main_result.run_pending(protocol, args.results, args.runs, deadline, args.max_jobs)

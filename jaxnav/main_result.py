@@ -35,7 +35,7 @@ TABLE_BEGIN, TABLE_END = "<!-- main-result table: begin -->", "<!-- main-result 
 
 @dataclass(frozen=True)
 class Protocol:
-    policy: str  # the pretrained policy: converted dir, checkpoint or ``random:PRESET:SEED``
+    policy: str  # the pretrained policy: ``pretrained:NAME``, converted dir, checkpoint or ``random:PRESET:SEED``
     families: dict = field(default_factory=lambda: dict(FAMILIES))  # family -> (train preset, split names)
     seeds: tuple[int, ...] = SEEDS
     split_specs: dict = field(default_factory=lambda: dict(evaluate.SPLITS))  # split -> scene specs

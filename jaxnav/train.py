@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxnav import freeze, reward, sampler
+from jaxnav import freeze, pretrained, reward, sampler
 from jaxnav.buffer import GroupBuffer
 from jaxnav.collect import Collector, CollectConfig
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
@@ -267,7 +267,11 @@ def _stack(groups: list[dict]) -> dict:
 
 
 def _base_policy(source: str) -> tuple[PolicyConfig, dict]:
-    """Parameters named by a policy source: ``random:PRESET:SEED``, a run dir or a checkpoint path."""
+    """Parameters named by a policy source: ``random:PRESET:SEED``, ``pretrained:NAME`` (a policy
+    shipped in `jaxnav.pretrained`, found wherever the package is installed), a run dir or a
+    checkpoint path."""
+    if source.startswith("pretrained:"):
+        source = str(pretrained.path(source.split(":", 1)[1]))
     if (Path(source) / "run.json").exists():
         return load_run_policy(source)
     if source.startswith("random:"):
@@ -302,7 +306,7 @@ def initial_policy(cfg: TrainConfig, policy: str | None) -> tuple[PolicyConfig, 
     if policy is None:
         source = f"random:{cfg.policy}:{cfg.seed}"
     else:
-        source = policy if policy.startswith("random:") else str(Path(policy).resolve())
+        source = policy if policy.startswith(("random:", "pretrained:")) else str(Path(policy).resolve())
     return (*_base_policy(source), source)
 
 

@@ -83,6 +83,15 @@ def test_each_iteration_keeps_the_best_of_its_own_window(tiny_run):
         assert r["best_at"] == int(np.argmax(smoothed))
 
 
+def test_a_shipped_policy_is_named_by_a_location_free_source():
+    from checkpoints_port import load_policy
+    from jaxnav import pretrained
+    cfg, params, source = train.initial_policy(train.tiny(), "pretrained:navdp_small")
+    assert source == "pretrained:navdp_small"  # what run.json records
+    _, direct = load_policy(str(pretrained.path("navdp_small")))
+    assert train.policy_digest(params) == train.policy_digest(direct)
+
+
 def test_scored_observations_are_spread_over_the_buffer():
     assert train._spread(10, 4).tolist() == [0, 3, 6, 9] and train._spread(3, 64).tolist() == [0, 1, 2]
 

@@ -11,7 +11,7 @@ from pxr import Gf, Usd, UsdGeom
 from mjx_envs.scene import episodes as ep
 from mjx_envs.scene.core import Parts, pad_scene, stack_scenes
 from mjx_envs.scene.families import FAMILIES, generate, make_scene
-from mjx_envs.scene.grid import GridConfig, geodesic, occupancy, path_lengths
+from mjx_envs.scene.grid import Grid, GridConfig, footprint_clearance, geodesic, occupancy, path_lengths
 from mjx_envs.scene.mesh import collision_boxes, load_mesh
 from mjx_envs.scene.usd import load_usd
 
@@ -253,6 +253,40 @@ def test_no_reachable_pair_is_a_clear_error():
     open_, _ = generate("cluttered-easy", 0, 1)
     with pytest.raises(ep.NoReachableEpisode, match="no reachable start/goal"):
         ep.sample(occupancy(open_), np.random.default_rng(0), 4, 60.0, 70.0, max_tries=3)
+
+
+def test_footprint_clearance_hand_values():
+    p = Parts()
+    p.box((0, 0, 0.25), (1.0, 0.5, 0.25))  # footprint x in [-1, 1], y in [-0.5, 0.5]
+    p.cylinder((4, 0, 0.25), 0.5, 0.25)
+    p.box((0, 3, 2.0), (1.0, 1.0, 0.2))  # above the band: ignored
+    pts = [[2.0, 0.0], [0.0, 1.5], [2.0, 1.5], [3.0, 0.0], [0.0, 0.0], [9.5, 0.0]]
+    d = footprint_clearance(p.scene((-10, 10, -10, 10)), pts)
+    np.testing.assert_allclose(d, [1.0, 1.0, np.hypot(1.0, 1.0), 0.5, 0.0, 0.5], atol=1e-9)
+
+
+def test_generated_starts_leave_the_base_clear_of_obstacles():
+    """The base's capsule (not only its centre's free cell) clears every obstacle at its start heading."""
+    for spec in ("home:1", "cluttered-hard:0"):
+        family, seed = spec.split(":")
+        scene, e = generate(family, int(seed), 48)
+        clear = [ep._base_clearance(lambda q: footprint_clearance(scene, q), s[:2], s[2], ep.BASE)[0] for s in e.start]
+        assert min(clear) >= ep.BASE[1]
+
+
+def test_base_capsule_matches_the_robot():
+    from mjx_envs.robot import RobotSpec
+    r = RobotSpec()
+    assert ep.BASE == pytest.approx((r.length / 2 - r.width / 2, r.width / 2))
+
+
+def test_starts_with_fewer_goals_in_range_than_asked_still_give_pairs():
+    occupied = np.ones((7, 3), bool)
+    occupied[1:6, 1] = False  # a corridor of 5 free cells: only its two ends are 0.4 m apart
+    grid = Grid(occupied=occupied, inflated=occupied.copy(), origin=np.zeros(2), resolution=0.1)
+    e = ep.sample(grid, np.random.default_rng(0), 4, 0.35, 0.45, goals_per_start=4)
+    assert np.allclose(np.abs(e.start[:, 0] - e.goal[:, 0]), 0.4, atol=1e-6)
+    np.testing.assert_allclose(e.geodesic, 0.4, atol=1e-6)
 
 
 # --- USD ---------------------------------------------------------------------------------------

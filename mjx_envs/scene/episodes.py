@@ -15,6 +15,8 @@ from flax import struct
 from mjx_envs.scene.grid import Grid, free_graph, geodesic, largest_component, path_lengths
 
 SUFFIX = "_pointgoal_start_goal_pairs.npy"
+BASE = (0.1, 0.25)  # the base's capsule: axis half-length and radius, m (mjx_envs.robot.RobotSpec)
+_HEADINGS = np.linspace(-np.pi, np.pi, 16, endpoint=False)
 
 
 class NoReachableEpisode(ValueError):
@@ -79,9 +81,17 @@ def from_pairs(pairs, grid: Grid | None = None) -> Episodes:
 
 
 def sample(grid: Grid, rng: np.random.Generator, n: int, min_dist: float, max_dist: float,
-           goals_per_start: int = 4, max_tries: int = 50) -> Episodes:
+           goals_per_start: int = 4, max_tries: int = 50, clearance=None, base=BASE,
+           margin: float = 0.02) -> Episodes:
     """``n`` pairs with Euclidean start-goal distance in [min_dist, max_dist], both on the largest
-    free component, goal reachable from start; headings uniform."""
+    free component, goal reachable from start; headings uniform.
+
+    ``clearance``: world points (P, 2) -> metres to the nearest obstacle (`grid.footprint_clearance`).
+    With it, the base (capsule ``base``) must clear every obstacle by ``margin`` at the start: a
+    start where it fits at none of 16 headings is skipped, a heading where it does not fit drawn
+    again (a free cell alone leaves the capsule's ends in reach of walls).
+    """
+    fits = None if clearance is None else lambda xy, yaw: _base_clearance(clearance, xy, yaw, base) >= base[1] + margin
     comp = largest_component(grid.free)
     cells = np.argwhere(comp)
     if len(cells) == 0:
@@ -99,21 +109,44 @@ def sample(grid: Grid, rng: np.random.Generator, n: int, min_dist: float, max_di
         tries += 1
         si, sj = cells[rng.integers(len(cells))]
         s = np.array([xs[si], ys[sj]])
+        if fits is not None and not fits(s, _HEADINGS).any():
+            continue
         dist = geodesic(grid, s[None], graph)[0]
         eu = np.hypot(xs[:, None] - s[0], ys[None, :] - s[1])
         ok = np.argwhere(np.isfinite(dist) & (eu >= min_dist) & (eu <= max_dist))
         if len(ok) == 0:
             continue
         tries = 0
-        picked = [(xs[gi], ys[gj]) for gi, gj in ok[rng.choice(len(ok), min(goals_per_start, n - len(starts)),
-                                                               replace=False)]]
+        k = min(goals_per_start, n - len(starts), len(ok))  # a start may have fewer goals in range
+        picked = [(xs[gi], ys[gj]) for gi, gj in ok[rng.choice(len(ok), k, replace=False)]]
         starts += [s] * len(picked)
         goals += picked
         geo += list(path_lengths(grid, s, picked, graph))
     yaw = rng.uniform(-np.pi, np.pi, n)
+    if fits is not None:
+        yaw = np.array([_fitting_heading(fits, s, y, rng) for s, y in zip(starts, yaw)])
     f = np.float32
     return Episodes(start=np.concatenate([np.asarray(starts), yaw[:, None]], -1).astype(f),
                     goal=np.asarray(goals, f), geodesic=np.asarray(geo, f))
+
+
+def _base_clearance(clearance, xy, yaw, base) -> np.ndarray:
+    """Distance from the capsule axis at ``xy`` and headings ``yaw`` (H,) to the obstacles (H,),
+    the axis sampled every 2.5 cm (so it errs by at most 1.25 cm)."""
+    yaw = np.atleast_1d(yaw)
+    t = np.linspace(-base[0], base[0], int(np.ceil(2 * base[0] / 0.025)) + 1)
+    pts = xy + t[None, :, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)[:, None]
+    return clearance(pts.reshape(-1, 2)).reshape(len(yaw), -1).min(1)
+
+
+def _fitting_heading(fits, xy, yaw: float, rng, tries: int = 32) -> float:
+    """``yaw`` if the base fits there, else a redrawn uniform one that fits (after ``tries`` draws,
+    the first of 16 even headings that does: `sample` keeps only starts with one)."""
+    for _ in range(tries):
+        if fits(xy, yaw)[0]:
+            return yaw
+        yaw = rng.uniform(-np.pi, np.pi)
+    return float(_HEADINGS[np.argmax(fits(xy, _HEADINGS))])
 
 
 def stack_episodes(items: list[Episodes]) -> Episodes:

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import dataclasses
 import zlib
+from functools import partial
 
 import numpy as np
 
 from mjx_envs.scene import episodes as ep
 from mjx_envs.scene.core import Parts, Scene, pad_scene
-from mjx_envs.scene.grid import GridConfig, occupancy
+from mjx_envs.scene.grid import GridConfig, footprint_clearance, occupancy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -303,7 +304,8 @@ def generate(family: str, seed: int, n_episodes: int = 100, grid: GridConfig = G
     cfg = config or FAMILIES[family]
     rng = _rng(family, seed)
     scene = (home if isinstance(cfg, HomeConfig) else cluttered)(rng, cfg)
-    return scene, ep.sample(occupancy(scene, grid), rng, n_episodes, *(distance or cfg.distance))
+    return scene, ep.sample(occupancy(scene, grid), rng, n_episodes, *(distance or cfg.distance),
+                            clearance=partial(footprint_clearance, scene, band=grid.band))
 
 
 def _family_scene(family: str, seed: int, n_episodes: int, grid: GridConfig, opts: dict, spec: str):
@@ -351,7 +353,8 @@ def _imported(scene: Scene, opts, n_episodes, grid, distance=(3.0, 15.0)):
     if "episodes" in opts:
         return scene, ep.from_pairs(ep.read_pairs(opts["episodes"]), g)
     return scene, ep.sample(g, np.random.default_rng(int(opts.get("seed", 0))), n_episodes,
-                            *(_distance("", opts) or distance))
+                            *(_distance("", opts) or distance),
+                            clearance=partial(footprint_clearance, scene, band=grid.band))
 
 
 def make_scene(spec: str, n_episodes: int = 100, sizes=None, grid: GridConfig = GridConfig()

@@ -103,6 +103,28 @@ def occupancy(scene, cfg: GridConfig = GridConfig()) -> Grid:
     return Grid(occupied=occ, inflated=clearance <= cfg.radius, origin=origin, resolution=res)
 
 
+def footprint_clearance(scene, points, band: tuple[float, float] = GridConfig.band) -> np.ndarray:
+    """Exact distance (P,) in metres from world points (P, 2) to the nearest footprint of a box
+    or cylinder whose height range meets ``band``, or to the scene's bounds (0 inside a footprint)."""
+    g = lambda a: np.asarray(a, np.float64)
+    pts = np.atleast_2d(g(points))
+    x0, x1, y0, y1 = g(scene.bounds)
+    out = np.minimum.reduce([pts[:, 0] - x0, x1 - pts[:, 0], pts[:, 1] - y0, y1 - pts[:, 1]]).clip(min=0)
+    keep = np.asarray(scene.box_valid) & _in_band(g(scene.box_pos)[:, 2], g(scene.box_half)[:, 2], band)
+    if keep.any():
+        pos, half, yaw = g(scene.box_pos)[keep, :2], g(scene.box_half)[keep, :2], g(scene.box_yaw)[keep]
+        c, s = np.cos(yaw), np.sin(yaw)
+        d = pts[:, None] - pos[None]
+        lx = np.abs(c * d[..., 0] + s * d[..., 1]) - half[:, 0]
+        ly = np.abs(c * d[..., 1] - s * d[..., 0]) - half[:, 1]
+        out = np.minimum(out, np.hypot(np.maximum(lx, 0), np.maximum(ly, 0)).min(1))
+    keep = np.asarray(scene.cyl_valid) & _in_band(g(scene.cyl_pos)[:, 2], g(scene.cyl_half_height), band)
+    if keep.any():
+        d = np.linalg.norm(pts[:, None] - g(scene.cyl_pos)[keep, :2][None], axis=-1) - g(scene.cyl_radius)[keep]
+        out = np.minimum(out, d.clip(min=0).min(1))
+    return out
+
+
 def _mark_discs(occ, origin, res, centres, radii):
     """Marks cells whose centres lie within ``radii`` of ``centres``."""
     xs = origin[0] + (np.arange(occ.shape[0]) + 0.5) * res

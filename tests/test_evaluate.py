@@ -73,7 +73,9 @@ def test_cli_passes_precision_and_packing_to_the_evaluation(tmp_path, monkeypatc
     assert (seen["cfg"].precision, seen["cfg"].min_batch) == ("bf16", 8)
 
 
-SHIPPED_EPISODES_SHA256 = "ef6d084bad0864184371cea360e8f8286a6e3838b82f3532d6eebc6aa870ca99"
+# regenerated once, on 2026-12-16 (fourth session), before any valid main-result job: start headings
+# that let the base touch an obstacle were redrawn (experiments/RESULTS.md)
+SHIPPED_EPISODES_SHA256 = "d085c61a5a43b0df7fac8d1c59a46e1be29e71f93b3b545073ec2d5735bc5c9b"
 
 
 def test_shipped_episode_files_are_unchanged():

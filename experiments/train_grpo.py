@@ -17,7 +17,7 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--preset", choices=sorted(train.TRAIN_PRESETS), default="tiny")
     ap.add_argument("--policy", help="NavDP .ckpt, converted dir, or earlier run dir (default: random init)")
     ap.add_argument("--out", default="runs/grpo", help="run directory")
-    ap.add_argument("--resume", action="store_true", help="continue the run in --out")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out (with its own policy unless --policy names the same parameters)")
     ap.add_argument("--dry-run", action="store_true", help="print the trainable parameter count and exit")
     ap.add_argument("--iterations", type=int)
     ap.add_argument("--episodes", type=int, help="episodes collected per iteration")

@@ -5,12 +5,13 @@ current policy in batched MJX envs, scoring every sampled group with the depth-i
 and storing it (memory tokens, goal embedding, chain, rewards, occupancy grids) in the
 disk-backed buffer; run E epochs of jitted GRPO updates, every U minibatches scoring the
 params on a fixed set of buffer observations (fresh samples, no env steps) and keeping the
-best by the score smoothed over a window; start the next iteration from the best.
+best by the score smoothed over a centred window; start the next iteration from the best.
 
 The run directory holds ``metrics.jsonl`` (one record per iteration), TensorBoard logs,
 ``metrics.png``, orbax checkpoints of the trainable state after each iteration
 (``checkpoints/``) and of the best one (``best/``), and ``run.json`` (config and policy
-source: the frozen parameters are rebuilt from it, never duplicated per checkpoint).
+source: the frozen parameters are rebuilt from it, never duplicated per checkpoint). A resumed
+run keeps its policy and settings (`check_resumable`).
 """
 from __future__ import annotations
 

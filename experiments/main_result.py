@@ -23,7 +23,7 @@ def parse(argv=None):
                     "recorded by name, so runs carried to another machine still find it)")
     ap.add_argument("--results", default=str(ROOT / "results"), help="per-episode JSON (kept in the repo)")
     ap.add_argument("--runs", default=str(ROOT.parent / "runs" / "main"), help="GRPO run directories (checkpoints; not kept)")
-    ap.add_argument("--max-minutes", type=float, help="run: start no job after this, stop GRPO between iterations")
+    ap.add_argument("--max-minutes", type=float, help="run: start no job after this; a GRPO run stops at it (mid-iteration: snapshotted, resumed on the same machine)")
     ap.add_argument("--max-jobs", type=int, help="run: stop after completing this many jobs")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
     return ap.parse_args(argv)

@@ -2,12 +2,14 @@
 
     python -m experiments.train_grpo --preset tiny --out runs/tiny
     python -m experiments.train_grpo --preset paper --policy navdp.ckpt --out runs/paper [--resume]
+    python -m experiments.train_grpo --preset paper --out runs/paper --max-minutes 9   # then --resume
     python -m experiments.train_grpo --preset paper --dry-run
 """
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 from jaxnav import train
 
@@ -18,6 +20,8 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--policy", help="NavDP .ckpt, converted dir, or earlier run dir (default: random init)")
     ap.add_argument("--out", default="runs/grpo", help="run directory")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out (with its own policy unless --policy names the same parameters)")
+    ap.add_argument("--max-minutes", type=float,
+                    help="stop after this long, mid-iteration if need be (its collection is snapshotted); --resume goes on")
     ap.add_argument("--dry-run", action="store_true", help="print the trainable parameter count and exit")
     ap.add_argument("--iterations", type=int)
     ap.add_argument("--episodes", type=int, help="episodes collected per iteration")
@@ -42,7 +46,8 @@ def main(argv=None) -> int:
               f"{train.trainable_count(cfg):,} parameters")
         return 0
     try:
-        records = train.train(cfg, args.out, policy=args.policy, resume=args.resume)
+        deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
+        records = train.train(cfg, args.out, policy=args.policy, resume=args.resume, deadline=deadline)
     except train.TrainingDiverged as e:
         sys.exit(f"error: training stopped: {e} (best checkpoint kept in {args.out}/best)")
     for r in records:

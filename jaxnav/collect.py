@@ -4,12 +4,17 @@ One jitted tick: observations in NavDP's layout -> sampler (G candidates per env
 depth-image reward of every candidate (scored, not executed) -> the executed candidate
 (NavDP's critic pick by default) -> env step with auto-reset. The host loop stores every
 ``store_every``-th tick's groups in the buffer, keyed by episode, until enough episodes
-have finished.
+have finished. A collection can stop at a deadline and go on later exactly where it stopped
+(`Progress`, `save_progress`, `load_progress`).
 """
 from __future__ import annotations
 
+import json
+import os
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +24,7 @@ from tqdm.auto import tqdm
 from jaxnav import reward, sampler
 from jaxnav.config import PolicyConfig
 from jaxnav.grpo import GRPOConfig
+from jaxnav.runlog import DeadlineReached
 from jaxnav.update import groups_from_samples
 
 EXECUTED = ("critic", "reward", "random")
@@ -86,6 +92,11 @@ def make_tick(policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.R
     return tick
 
 
+# (configs, padded scene sizes) -> (jitted reset, jitted tick): collectors of one process (a
+# resumed run, another trainer) share them instead of tracing and compiling them again
+_PROGRAMS: dict = {}
+
+
 class Collector:
     """Builds batched envs for a window of scenes and collects episodes into a buffer.
 
@@ -98,19 +109,25 @@ class Collector:
         from jaxnav.envs import pool_sizes
         self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg = policy_cfg, cfg, reward_cfg, grpo_cfg
         self.sizes = None if pool is None else pool_sizes(tuple(pool), cfg.episodes_per_scene)
-        self._ticks = {}  # padded scene sizes -> (jitted reset, jitted tick)
 
     def _env(self, scenes: tuple[str, ...]):
         from jaxnav.envs import batched_env, env_scenes
         scene_batch, pools, template = env_scenes(scenes, self.cfg.num_envs, self.cfg.episodes_per_scene, self.sizes)
-        if template.sizes not in self._ticks:
+        key = (self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg, template.sizes)
+        if key not in _PROGRAMS:
             env = batched_env(template, self.cfg.max_episode_time)
-            tick = make_tick(self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg, env)
-            self._ticks[template.sizes] = (jax.jit(env.reset), tick)
-        return (*self._ticks[template.sizes], scene_batch, pools)
+            _PROGRAMS[key] = (jax.jit(env.reset), make_tick(self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg, env))
+        return (*_PROGRAMS[key], scene_batch, pools)
 
-    def collect(self, params, scenes: tuple[str, ...], buffer, key, desc: str = "collect") -> dict:
-        """Run until ``cfg.episodes`` episodes finish; returns collection statistics."""
+    def collect(self, params, scenes: tuple[str, ...], buffer, key, desc: str = "collect",
+                start: Progress | None = None, snapshot: Callable[[Progress], None] | None = None,
+                snapshot_s: float = 60.0, stop: Callable[[], bool] | None = None) -> dict:
+        """Run until ``cfg.episodes`` episodes finish; returns collection statistics.
+
+        ``start`` continues a stopped collection (same params, scenes and key; ``buffer`` loaded
+        with the state it was snapshotted with). ``snapshot(progress)`` is called every
+        ``snapshot_s`` seconds; when ``stop()`` turns true after a tick, a last snapshot is taken
+        and `DeadlineReached` raised."""
         cfg = self.cfg
         reset, tick, scene_batch, pools = self._env(tuple(scenes))
         # Params and env state committed to one device: a mix (mesh-replicated or committed
@@ -119,28 +136,117 @@ class Collector:
         device = jax.devices()[0]
         params = jax.device_put(params, device)
         k_reset, k_ticks = jax.random.split(key)
-        state = jax.device_put(reset(jax.random.split(k_reset, cfg.num_envs), scene_batch, pools), device)
-        episode_ids = np.arange(cfg.num_envs)
-        next_id, finished, reward_sum, groups_stored, t0 = cfg.num_envs, [], 0.0, 0, time.perf_counter()
-        with tqdm(total=cfg.episodes, desc=desc, leave=False) as bar:
-            for t in range(cfg.max_ticks):
-                state, groups, ended, info = tick(params, state, jax.random.fold_in(k_ticks, t))
-                if t % cfg.store_every == 0:
+        fresh = reset(jax.random.split(k_reset, cfg.num_envs), scene_batch, pools)
+        p = start or Progress(0, fresh, np.arange(cfg.num_envs), cfg.num_envs, [], 0.0, 0, 0.0)
+        state = jax.device_put(restore_tree(fresh, p.state) if start else fresh, device)
+        t0 = last_snapshot = time.perf_counter()
+        with tqdm(total=cfg.episodes, initial=min(len(p.finished), cfg.episodes), desc=desc, leave=False) as bar:
+            while p.t < cfg.max_ticks and len(p.finished) < cfg.episodes:
+                state, groups, ended, info = tick(params, state, jax.random.fold_in(k_ticks, p.t))
+                if p.t % cfg.store_every == 0:
                     groups = jax.device_get(groups)
-                    buffer.add_batch(groups, episode_ids.copy())
-                    reward_sum += float(groups["rewards"].mean()) * cfg.num_envs
-                    groups_stored += cfg.num_envs
+                    buffer.add_batch(groups, p.episode_ids.copy())
+                    p.reward_sum += float(groups["rewards"].mean()) * cfg.num_envs
+                    p.groups_stored += cfg.num_envs
                 ended = np.asarray(ended)
                 for i in np.flatnonzero(ended):
-                    finished.append({k: float(np.asarray(v)[i]) for k, v in info.items()})
-                    episode_ids[i], next_id = next_id, next_id + 1
+                    p.finished.append({k: float(np.asarray(v)[i]) for k, v in info.items()})
+                    p.episode_ids[i], p.next_id = p.next_id, p.next_id + 1
+                p.t += 1
                 bar.update(min(int(ended.sum()), cfg.episodes - bar.n))
-                if len(finished) >= cfg.episodes:
+                if len(p.finished) >= cfg.episodes:
                     break
+                now = time.perf_counter()
+                halt = stop is not None and stop()
+                if snapshot is not None and (halt or now - last_snapshot >= snapshot_s):
+                    snapshot(p.with_state(state, p.seconds + now - t0))
+                    last_snapshot = now
+                if halt:
+                    raise DeadlineReached(f"collection stopped after {p.t} ticks, {len(p.finished)} episodes")
         buffer.flush()
-        return summarize(finished[:cfg.episodes]) | {
-            "mean_reward": reward_sum / max(groups_stored, 1), "groups": groups_stored, "ticks": t + 1,
-            "collect_time_s": time.perf_counter() - t0}
+        return summarize(p.finished[:cfg.episodes]) | {
+            "mean_reward": p.reward_sum / max(p.groups_stored, 1), "groups": p.groups_stored, "ticks": p.t,
+            "collect_time_s": p.seconds + time.perf_counter() - t0}
+
+
+@dataclass
+class Progress:
+    """Where a collection stands after ``t`` ticks: enough to go on exactly."""
+    t: int
+    state: object  # the env state (a pytree; after `load_progress`, its leaves)
+    episode_ids: np.ndarray  # [num_envs] the episode each env is running
+    next_id: int
+    finished: list[dict]  # the finished episodes' statistics
+    reward_sum: float
+    groups_stored: int
+    seconds: float  # collection time so far
+
+    def with_state(self, state, seconds: float) -> Progress:
+        return Progress(self.t, state, self.episode_ids.copy(), self.next_id, list(self.finished),
+                        self.reward_sum, self.groups_stored, seconds)
+
+
+def _is_key(x) -> bool:
+    return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def restore_tree(template, leaves):
+    """``template``'s pytree with ``leaves`` (numpy, PRNG keys as key data) put back in."""
+    flat, treedef = jax.tree.flatten(template)
+    if len(leaves) != len(flat):
+        raise ValueError(f"saved collection state has {len(leaves)} arrays, this env's has {len(flat)}")
+    out = []
+    for i, (t, x) in enumerate(zip(flat, leaves)):
+        x = jax.random.wrap_key_data(x, impl=jax.random.key_impl(t)) if _is_key(t) else x
+        if x.shape != t.shape or x.dtype != t.dtype:
+            raise ValueError(f"saved collection state array {i}: {x.dtype}{x.shape}, expected {t.dtype}{t.shape}")
+        out.append(x)
+    return jax.tree.unflatten(treedef, out)
+
+
+def save_progress(directory, iteration: int, progress: Progress | None, buffer_state: dict,
+                  stats: dict | None = None) -> None:
+    """Atomically records a collection in progress (``progress``) or finished (``stats``) with the
+    buffer snapshot it goes with; the state file named by the previous record is deleted last."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    record = {"iteration": iteration, "buffer": buffer_state, "stats": stats, "progress": None}
+    if progress is not None:
+        name = f"state_{progress.t:08d}.npz"
+        leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(progress.state)]
+        with open(directory / (name + ".tmp"), "wb") as f:
+            np.savez(f, *jax.device_get(leaves))
+        os.replace(directory / (name + ".tmp"), directory / name)
+        record["progress"] = asdict(progress.with_state(name, progress.seconds)) | {
+            "episode_ids": progress.episode_ids.tolist()}
+    tmp = directory / "progress.json.tmp"
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, directory / "progress.json")
+    keep = record["progress"] and record["progress"]["state"]
+    for old in directory.glob("state_*.npz"):
+        if old.name != keep:
+            old.unlink()
+
+
+def load_progress(directory) -> dict | None:
+    """The record `save_progress` wrote last (``progress`` a `Progress` whose state is the saved
+    leaves), or None."""
+    path = Path(directory) / "progress.json"
+    if not path.exists():
+        return None
+    record = json.loads(path.read_text())
+    if record["progress"] is not None:
+        p = dict(record["progress"])
+        with np.load(Path(directory) / p["state"]) as z:
+            p["state"] = [z[f"arr_{i}"] for i in range(len(z.files))]
+        p["episode_ids"] = np.asarray(p["episode_ids"], np.int64)
+        record["progress"] = Progress(**p)
+    return record
+
+
+def clear_progress(directory) -> None:
+    for path in Path(directory).glob("*"):
+        path.unlink()
 
 
 def summarize(episodes: list[dict]) -> dict:

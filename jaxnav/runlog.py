@@ -11,6 +11,10 @@ from pathlib import Path
 import numpy as np
 
 
+class DeadlineReached(Exception):
+    """Work stopped at its deadline; what it had done is saved, and a resume goes on from there."""
+
+
 class MetricsLog:
     """Appends one JSON object per record to ``metrics.jsonl`` and mirrors scalars to TensorBoard."""
 

@@ -11,11 +11,15 @@ The run directory holds ``metrics.jsonl`` (one record per iteration), TensorBoar
 ``metrics.png``, orbax checkpoints of the trainable state after each iteration
 (``checkpoints/``) and of the best one (``best/``), and ``run.json`` (config and policy
 source: the frozen parameters are rebuilt from it, never duplicated per checkpoint). A resumed
-run keeps its policy and settings (`check_resumable`).
+run keeps its policy and settings (`check_resumable`). While an iteration collects, ``collect/``
+holds a snapshot of it (env states, finished episodes, the buffer's index) every minute and
+at a deadline, so a run stopped mid-iteration goes on from its last snapshot if ``buffer/`` is
+still there (same machine), else collects that iteration afresh.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -33,12 +37,13 @@ from tqdm.auto import tqdm
 
 from jaxnav import freeze, pretrained, reward, sampler
 from jaxnav.buffer import GroupBuffer
-from jaxnav.collect import Collector, CollectConfig
+from jaxnav.collect import Collector, CollectConfig, clear_progress, load_progress, save_progress
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
 from jaxnav.grpo import GRPOConfig
-from jaxnav.runlog import CentredBest, Checkpoints, MetricsLog, plain_record, plot_metrics
+from jaxnav.runlog import CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics
 from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
 
+SNAPSHOT_S = 60.0  # seconds between snapshots of a collection in progress
 PLOT_KEYS = ["mean_reward", "success_rate", "best_score", "loss", "approx_kl", "clip_fraction", "zero_spread_fraction"]
 
 
@@ -93,8 +98,10 @@ def _keys(seed: int, iteration: int) -> dict:
     return dict(zip(names, jax.random.split(jax.random.fold_in(jax.random.key(seed), iteration), len(names))))
 
 
+@functools.lru_cache(maxsize=8)
 def make_scorer(policy_cfg: PolicyConfig, cfg: TrainConfig):
-    """Jitted mean reward of fresh samples on stored observations (memory, goal, grids)."""
+    """Jitted mean reward of fresh samples on stored observations (memory, goal, grids); one per
+    config and process."""
 
     @jax.jit
     def score(params, groups, key):
@@ -130,7 +137,7 @@ class Trainer:
         self.ckpt = Checkpoints(self.run_dir)
         self.log = MetricsLog(self.run_dir)
         self.best_tree = jax.device_get(_trainable_tree(self.state))
-        self.start = 0
+        self.start, self.pending, self.deadline = 0, None, None
         tmp = self.run_dir / "run.json.tmp"
         tmp.write_text(json.dumps({"train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
                                    "policy_source": policy_source, "policy_digest": policy_digest(params)}, indent=1))
@@ -138,12 +145,27 @@ class Trainer:
 
     # -- resume ----------------------------------------------------------------------------
     def resume(self) -> bool:
-        """Continue from the last completed iteration; False when there is none."""
-        like = _trainable_tree(self.state)
-        restored = self.ckpt.restore(like)
-        if restored is None:
-            return False
-        it, tree, meta = restored
+        """Continue from the last completed iteration and the next one's collection snapshot;
+        False when there is neither."""
+        restored = self.ckpt.restore(_trainable_tree(self.state))
+        if restored is not None:
+            self._resume_iteration(*restored)
+        self.pending = self._pending_collection()
+        return restored is not None or self.pending is not None
+
+    def _pending_collection(self) -> dict | None:
+        """The snapshot of iteration ``start``'s collection with its buffer loaded, if both are there."""
+        try:
+            record = load_progress(self.progress_dir)
+            if record is None or record["iteration"] != self.start:
+                return None
+            self.buffer.load(record["buffer"])
+        except FileNotFoundError as e:
+            tqdm.write(f"collection snapshot incomplete ({e}): iteration {self.start} collects afresh")
+            return None
+        return record
+
+    def _resume_iteration(self, it: int, tree, meta: dict) -> None:
         self._set_state(tree)
         self.best_tree = jax.device_get(tree)  # each iteration ends on (and saves) its best
         if self.ckpt.best_step() != it:  # killed between the two saves of iteration ``it``
@@ -152,20 +174,39 @@ class Trainer:
         self.log.truncate(lambda r: r.get("iteration", -1) <= it)
         if "record" in meta and not any(r.get("iteration") == it for r in self.log.read()):
             self.log.write(meta["record"], it)  # killed after the checkpoint, before the log line
-        return True
 
     def _set_state(self, tree) -> None:
         self.state = replicate(self.state.replace(**tree), data_mesh())
 
     # -- one iteration ---------------------------------------------------------------------
+    @property
+    def progress_dir(self) -> Path:
+        return self.run_dir / "collect"
+
+    def _past_deadline(self) -> bool:
+        return self.deadline is not None and time.monotonic() >= self.deadline
+
+    def _snapshot(self, it: int, progress, stats: dict | None = None) -> None:
+        save_progress(self.progress_dir, it, progress, self.buffer.state_dict(), stats)
+
     def _collect(self, it: int, keys) -> dict:
-        self.buffer.clear()
+        """Collects iteration ``it`` (or goes on with its snapshot), then records it as collected
+        so that a stop during the update redoes only the update."""
+        pending, self.pending = self.pending, None
+        if pending is not None and pending["stats"] is not None:
+            return pending["stats"]
+        if pending is None:
+            self.buffer.clear()
         scenes = self.cfg.scenes_for(it)
-        stats = self.collector.collect(self.state.params, scenes, self.buffer, keys["collect"],
-                                       desc=f"iter {it} collect")
+        stats = self.collector.collect(
+            self.state.params, scenes, self.buffer, keys["collect"], desc=f"iter {it} collect",
+            start=pending and pending["progress"], snapshot=lambda p: self._snapshot(it, p),
+            snapshot_s=SNAPSHOT_S, stop=self._past_deadline)
         if not math.isfinite(stats["mean_reward"]):
             raise TrainingDiverged(f"non-finite reward while collecting iteration {it}")
-        return stats | {"scenes": list(scenes)}
+        stats |= {"scenes": list(scenes)}
+        self._snapshot(it, None, stats)
+        return stats
 
     def _score(self, eval_groups, key) -> float:
         s = float(self.score(self.state.params, eval_groups, key))
@@ -190,6 +231,8 @@ class Trainer:
         history = []
         with tqdm(total=total, desc=f"iter {it} update", leave=False) as bar:
             for chunk in _chunks(batches, cfg.eval_every):
+                if history and self._past_deadline():
+                    raise DeadlineReached(f"update of iteration {it} stopped (it restarts on resume)")
                 self.state, metrics = self.update(self.state, _stack(chunk), keys["update"])
                 metrics = jax.device_get(metrics)
                 try:
@@ -207,31 +250,42 @@ class Trainer:
             "ratio_first": float(np.atleast_1d(history[0]["ratio_mean"])[0])}
 
     def iteration(self, it: int) -> dict:
-        keys, t0 = _keys(self.cfg.seed, it), time.perf_counter()
-        record = {"iteration": it} | self._collect(it, keys) | self._update(it, keys)
+        keys = _keys(self.cfg.seed, it)
+        record = {"iteration": it} | self._collect(it, keys)
+        t0 = time.perf_counter()
+        record |= self._update(it, keys)
         self._set_state(self.best_tree)  # the next iteration starts from the best
-        record["iteration_s"] = time.perf_counter() - t0
+        record["iteration_s"] = record["collect_time_s"] + time.perf_counter() - t0  # earlier calls' collecting too
         # the record rides in the checkpoint too, so a kill before the log line loses nothing
         meta = {"iteration": it, "best_score": record["best_score"], "best_at": record["best_at"],
                 "record": plain_record(record)}
         self.ckpt.save(it, self.best_tree, meta)
         self.ckpt.save_best(it, self.best_tree, meta)
         self.log.write(record, it)
+        clear_progress(self.progress_dir)
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record
 
     def run(self, deadline: float | None = None) -> list[dict]:
-        """The remaining iterations; with ``deadline`` (``time.monotonic()`` seconds) none starts
-        unless the longest one so far (earlier calls' included) would still end before it."""
+        """The remaining iterations. With ``deadline`` (``time.monotonic()`` seconds) no fresh
+        iteration starts unless the longest one so far (earlier calls' included) would end before
+        it, and one running at the deadline stops there (collection snapshotted; resume goes on)."""
+        self.deadline = deadline
         out, longest = [], max([r.get("iteration_s", 0.0) for r in self.log.read()], default=0.0)
         for it in tqdm(range(self.start, self.cfg.iterations), desc="GRPO iterations",
                        initial=self.start, total=self.cfg.iterations):
-            if deadline is not None and time.monotonic() + longest > deadline:
+            if self.pending is None and deadline is not None and time.monotonic() + longest > deadline:
                 tqdm.write(f"stopping before iteration {it}: too little time left (resume continues)")
                 return out
-            t0 = time.monotonic()
-            out.append(self.iteration(it))
-            longest = max(longest, time.monotonic() - t0)
+            try:
+                out.append(self.iteration(it))
+            except DeadlineReached as e:
+                tqdm.write(f"stopping at the deadline: {e} (resume continues)")
+                self._set_state(self.best_tree)  # iteration ``it``'s start: a later run() goes on from there
+                self.pending = self._pending_collection()
+                return out
+            self.start = it + 1
+            longest = max(longest, out[-1]["iteration_s"])
         shutil.rmtree(self.run_dir / "buffer", ignore_errors=True)
         return out
 
@@ -339,10 +393,11 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
 
 
 def _resumable_run(run_dir) -> dict | None:
-    """``run.json`` of a run that has checkpoints (None otherwise)."""
+    """``run.json`` of a run that has checkpoints or a collection snapshot (None otherwise)."""
     run_file = Path(run_dir) / "run.json"
     has_ckpt = any(p.name.isdigit() for p in (Path(run_dir) / "checkpoints").glob("*"))
-    return json.loads(run_file.read_text()) if run_file.exists() and has_ckpt else None
+    has_snapshot = (Path(run_dir) / "collect" / "progress.json").exists()
+    return json.loads(run_file.read_text()) if run_file.exists() and (has_ckpt or has_snapshot) else None
 
 
 def check_resumable(run: dict, cfg: TrainConfig, source: str, params, run_dir) -> None:

@@ -23,6 +23,7 @@ feed each process's share of every minibatch through `shard_batches`.
 """
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 
@@ -145,9 +146,11 @@ def _from_micro(x):
     return jnp.swapaxes(x, 0, 1).reshape(-1, *x.shape[2:])
 
 
+@functools.lru_cache(maxsize=8)
 def make_update(policy_cfg: PolicyConfig, grpo_cfg: GRPOConfig, update_cfg: UpdateConfig = UpdateConfig(),
                 mesh: Mesh | None = None):
-    """``update(state, batches, key) -> (state, metrics)``, jitted with the state donated.
+    """``update(state, batches, key) -> (state, metrics)``, jitted with the state donated; one
+    per configuration and process (trainers of one process share its compiled programs).
 
     batches: the layout above stacked to [S, M, ...] (numpy is fine; several processes: use
     `shard_batches`). key is unused (the chains are stored and the minibatches arrive

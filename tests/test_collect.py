@@ -22,9 +22,12 @@ def test_windows_of_one_pool_share_one_compiled_tick(tmp_path):
     for i, window in enumerate(windows):
         stats = collector.collect(params, window, buffer, jax.random.key(i))
         assert stats["episodes"] == cfg.collect.episodes
-    assert len(collector._ticks) == 1
-    (reset, tick), = collector._ticks.values()
+    mine = [v for k, v in collect._PROGRAMS.items() if k[:4] == (pcfg, cfg.collect, cfg.reward, cfg.grpo)]
+    assert len(mine) == 1
+    (reset, tick), = mine
     assert tick._cache_size() == 1 and reset._cache_size() == 1
+    again = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=pool)  # e.g. a resumed run's
+    assert again._env(windows[0])[1] is tick  # traced and compiled once per process
 
 
 def test_stored_log_probs_use_the_update_std_floor(tmp_path):

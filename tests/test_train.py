@@ -3,6 +3,7 @@ import dataclasses
 import json
 import math
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -40,10 +41,32 @@ def test_tiny_preset_runs_two_iterations_and_reward_rises(tiny_run):
         assert 0.0 <= r["clip_fraction"] <= 1.0 and math.isfinite(r["approx_kl"])
 
 
-def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path):
+def stop_at_check(monkeypatch, n):
+    """The trainer's deadline turns true at its n-th look (one look after each collection tick but
+    the last, then one before each chunk of minibatches but the first)."""
+    looks = iter(range(1, 10**9))
+    monkeypatch.setattr(train.Trainer, "_past_deadline", lambda self: next(looks) >= n)
+
+
+def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path, monkeypatch):
     run_dir, records = tiny_run
-    cfg = train.tiny()
-    train.train(dataclasses.replace(cfg, iterations=1), tmp_path)  # stops after iteration 0, as if killed
+    cfg, ticks = train.tiny(), records[0]["ticks"]
+    assert ticks > 5
+    stop_at_check(monkeypatch, 3)  # stopped at a deadline while collecting iteration 0
+    assert train.train(cfg, tmp_path, deadline=time.monotonic() + 3600) == []
+    progress = json.loads((tmp_path / "collect" / "progress.json").read_text())
+    assert progress["iteration"] == 0 and progress["progress"]["t"] == 3 and progress["stats"] is None
+    assert not any((tmp_path / "checkpoints").glob("[0-9]*"))
+    stop_at_check(monkeypatch, ticks - 3)  # resumed, then stopped in iteration 0's update
+    assert train.train(cfg, tmp_path, resume=True, deadline=time.monotonic() + 3600) == []
+    progress = json.loads((tmp_path / "collect" / "progress.json").read_text())
+    assert progress["stats"]["ticks"] == ticks and progress["progress"] is None
+    monkeypatch.undo()
+    first = train.train(dataclasses.replace(cfg, iterations=1), tmp_path, resume=True)  # ends iteration 0
+    assert [r["iteration"] for r in first] == [0] and first[0]["ticks"] == ticks
+    assert first[0]["mean_reward"] == pytest.approx(records[0]["mean_reward"], rel=1e-6)
+    assert first[0]["best_score"] == pytest.approx(records[0]["best_score"], rel=1e-5)
+    assert not (tmp_path / "collect" / "progress.json").exists()
     # ... between iteration 0's latest and best saves, or carried to a fresh machine with only
     # checkpoints/, run.json and metrics.jsonl (the buffer is refilled every iteration anyway)
     for part in ("best", "buffer", "tb", "metrics.png"):

@@ -1,5 +1,8 @@
-"""Collection compiles its tick once per run, whatever the window and the params' placement."""
+"""Collection: its tick compiled once per run whatever the window and the params' placement; snapshots."""
+import dataclasses
+
 import jax
+import pytest
 
 from jaxnav import collect, train
 from jaxnav.buffer import GroupBuffer
@@ -32,8 +35,6 @@ def test_windows_of_one_pool_share_one_compiled_tick(tmp_path):
 
 def test_stored_log_probs_use_the_update_std_floor(tmp_path):
     """With a non-default floor the stored logp_old equals the update's logp at the same params."""
-    import dataclasses
-
     import numpy as np
 
     from jaxnav import sampler
@@ -51,3 +52,31 @@ def test_stored_log_probs_use_the_update_std_floor(tmp_path):
     logp = sampler.chain_log_prob(params, pcfg, b["memory"], b["goal_embed"], b["chain_x"],
                                   grpo_cfg.k_prime, grpo_cfg.std_floor).sum(-1)
     np.testing.assert_allclose(logp, b["logp_old"], rtol=1e-4, atol=1e-2)
+
+
+def test_a_collection_snapshot_round_trips_exactly(tmp_path):
+    import numpy as np
+
+    state = {"pose": jax.numpy.arange(6.0).reshape(2, 3), "rng": jax.random.split(jax.random.key(7), 2),
+             "done": jax.numpy.array([True, False])}
+    p = collect.Progress(5, state, np.array([4, 1]), 6, [{"success": 1.0}], 2.5, 10, 1.25)
+    collect.save_progress(tmp_path, 3, p, {"shards": []})
+    collect.save_progress(tmp_path, 3, dataclasses.replace(p, t=9), {"shards": ["a"]})
+    assert sorted(f.name for f in tmp_path.glob("state_*")) == ["state_00000009.npz"]  # the older one is gone
+    record = collect.load_progress(tmp_path)
+    assert record["iteration"] == 3 and record["buffer"] == {"shards": ["a"]} and record["stats"] is None
+    q = record["progress"]
+    assert (q.t, q.episode_ids.tolist(), q.next_id, q.finished, q.reward_sum, q.groups_stored, q.seconds) == (
+        9, [4, 1], 6, [{"success": 1.0}], 2.5, 10, 1.25)
+    back = collect.restore_tree(state, q.state)
+    np.testing.assert_array_equal(back["pose"], state["pose"])
+    np.testing.assert_array_equal(back["done"], state["done"])
+    np.testing.assert_array_equal(jax.random.key_data(back["rng"]), jax.random.key_data(state["rng"]))
+    other = dict(state, pose=jax.numpy.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"array \d+: float32\(2, 3\), expected float32\(3, 3\)"):
+        collect.restore_tree(other, q.state)
+    (tmp_path / "state_00000009.npz").unlink()
+    with pytest.raises(FileNotFoundError):  # the trainer then collects the iteration afresh
+        collect.load_progress(tmp_path)
+    collect.save_progress(tmp_path, 3, None, {"shards": ["a"]}, stats={"ticks": 12})  # collected
+    assert collect.load_progress(tmp_path)["stats"] == {"ticks": 12} and not list(tmp_path.glob("state_*"))

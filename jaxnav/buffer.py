@@ -10,7 +10,8 @@ np.memmap. RAM holds one shard's write cache and a small index.
 Only the latest `capacity_episodes` episodes are kept, "latest" by the order in which
 episode ids first appear; groups of an evicted episode that arrive later are dropped, and
 a shard file is deleted once all its groups are evicted (a shard listed in the latest
-`state_dict` snapshot only at the next snapshot, so that snapshot stays loadable).
+`state_dict` snapshot only by `release` after the next one, so that the snapshot on disk stays
+loadable until the next is written).
 """
 from __future__ import annotations
 
@@ -66,7 +67,8 @@ class GroupBuffer:
         self._evicted: set[int] = set()
         self._next_shard = 0
         self._pinned: set[str] = set()  # shards of the latest snapshot
-        self._graveyard: list[str] = []  # evicted pinned shards, deleted at the next snapshot
+        self._graveyard: list[str] = []  # evicted pinned shards, released after the next snapshot
+        self._releasable: list[str] = []  # listed only by a superseded snapshot: `release` deletes them
         self._index: tuple[np.ndarray, np.ndarray] | None = None  # (source, row) per group
 
     # -- writing ------------------------------------------------------------------------
@@ -222,10 +224,10 @@ class GroupBuffer:
     # -- resuming -----------------------------------------------------------------------
 
     def state_dict(self) -> dict:
-        """A JSON-serialisable snapshot; flushes the write cache first."""
+        """A JSON-serialisable snapshot; flushes the write cache first. Once it is persisted,
+        `release` deletes the evicted shards that only the previous snapshot listed."""
         self.flush()
-        for name in self._graveyard:
-            (self.directory / name).unlink()
+        self._releasable += self._graveyard
         self._graveyard = []
         self._pinned = {name for name, _ in self._shards}
         schema = None
@@ -242,6 +244,12 @@ class GroupBuffer:
             "evicted": sorted(self._evicted),
             "next_shard": self._next_shard,
         }
+
+    def release(self) -> None:
+        """Deletes the shards no snapshot since the latest `state_dict` needs."""
+        for name in self._releasable:
+            (self.directory / name).unlink(missing_ok=True)
+        self._releasable = []
 
     def load(self, state: dict) -> None:
         """Restore a `state_dict` snapshot over the files in `directory`; shard files it

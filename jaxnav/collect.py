@@ -190,18 +190,32 @@ def _is_key(x) -> bool:
     return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
+class SnapshotMismatch(ValueError):
+    """A saved collection state that does not fit this env (e.g. saved by other code)."""
+
+
 def restore_tree(template, leaves):
     """``template``'s pytree with ``leaves`` (numpy, PRNG keys as key data) put back in."""
     flat, treedef = jax.tree.flatten(template)
     if len(leaves) != len(flat):
-        raise ValueError(f"saved collection state has {len(leaves)} arrays, this env's has {len(flat)}")
+        raise SnapshotMismatch(f"saved collection state has {len(leaves)} arrays, this env's has {len(flat)}")
     out = []
     for i, (t, x) in enumerate(zip(flat, leaves)):
         x = jax.random.wrap_key_data(x, impl=jax.random.key_impl(t)) if _is_key(t) else x
         if x.shape != t.shape or x.dtype != t.dtype:
-            raise ValueError(f"saved collection state array {i}: {x.dtype}{x.shape}, expected {t.dtype}{t.shape}")
+            raise SnapshotMismatch(f"saved collection state array {i}: {x.dtype}{x.shape}, expected {t.dtype}{t.shape}")
         out.append(x)
     return jax.tree.unflatten(treedef, out)
+
+
+def _write_synced(path: Path, write) -> None:
+    """``write(file)`` to a temporary name, synced, then moved to ``path``."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def save_progress(directory, iteration: int, progress: Progress | None, buffer_state: dict,
@@ -214,27 +228,25 @@ def save_progress(directory, iteration: int, progress: Progress | None, buffer_s
     if progress is not None:
         name = f"state_{progress.t:08d}.npz"
         leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(progress.state)]
-        with open(directory / (name + ".tmp"), "wb") as f:
-            np.savez(f, *jax.device_get(leaves))
-        os.replace(directory / (name + ".tmp"), directory / name)
+        _write_synced(directory / name, lambda f: np.savez(f, *jax.device_get(leaves)))
         record["progress"] = asdict(progress.with_state(name, progress.seconds)) | {
             "episode_ids": progress.episode_ids.tolist()}
-    tmp = directory / "progress.json.tmp"
-    tmp.write_text(json.dumps(record))
-    os.replace(tmp, directory / "progress.json")
+    _write_synced(directory / "progress.json", lambda f: f.write(json.dumps(record).encode()))
     keep = record["progress"] and record["progress"]["state"]
     for old in directory.glob("state_*.npz"):
         if old.name != keep:
             old.unlink()
 
 
-def load_progress(directory) -> dict | None:
+def load_progress(directory, iteration: int | None = None) -> dict | None:
     """The record `save_progress` wrote last (``progress`` a `Progress` whose state is the saved
-    leaves), or None."""
+    leaves), or None (also when it is of another iteration than ``iteration``, if given)."""
     path = Path(directory) / "progress.json"
     if not path.exists():
         return None
     record = json.loads(path.read_text())
+    if iteration is not None and record["iteration"] != iteration:
+        return None
     if record["progress"] is not None:
         p = dict(record["progress"])
         with np.load(Path(directory) / p["state"]) as z:

@@ -167,8 +167,8 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None,
                 max_jobs: int | None = None) -> list[Job]:
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``) or
     ``max_jobs`` have completed; returns the jobs completed. An evaluation starts only if its estimate (`eval_estimate`, from
-    ``results/jobs.jsonl``) would end in time; a GRPO run stops between iterations and ends
-    the call when it does (its evaluations need it)."""
+    ``results/jobs.jsonl``) would end in time; a GRPO run stops at the deadline (mid-iteration:
+    `train.Trainer.run`) and ends the call when it does (its evaluations need it)."""
     log = Path(results) / "jobs.jsonl"
     completed = []
     for job in jobs(p):

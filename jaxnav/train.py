@@ -27,6 +27,7 @@ import math
 import os
 import shutil
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,13 +38,14 @@ from tqdm.auto import tqdm
 
 from jaxnav import freeze, pretrained, reward, sampler
 from jaxnav.buffer import GroupBuffer
-from jaxnav.collect import Collector, CollectConfig, clear_progress, load_progress, save_progress
+from jaxnav.collect import (Collector, CollectConfig, SnapshotMismatch, clear_progress, load_progress,
+                            save_progress)
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
 from jaxnav.grpo import GRPOConfig
 from jaxnav.runlog import CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics
 from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
 
-SNAPSHOT_S = 60.0  # seconds between snapshots of a collection in progress
+SNAPSHOT_S = 60.0  # seconds between snapshots of a collection in progress; no iteration starts closer to a deadline
 PLOT_KEYS = ["mean_reward", "success_rate", "best_score", "loss", "approx_kl", "clip_fraction", "zero_spread_fraction"]
 
 
@@ -156,14 +158,13 @@ class Trainer:
     def _pending_collection(self) -> dict | None:
         """The snapshot of iteration ``start``'s collection with its buffer loaded, if both are there."""
         try:
-            record = load_progress(self.progress_dir)
-            if record is None or record["iteration"] != self.start:
-                return None
-            self.buffer.load(record["buffer"])
-        except FileNotFoundError as e:
-            tqdm.write(f"collection snapshot incomplete ({e}): iteration {self.start} collects afresh")
+            record = load_progress(self.progress_dir, self.start)
+            if record is not None:
+                self.buffer.load(record["buffer"])
+            return record
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:  # e.g. no buffer/ here
+            tqdm.write(f"collection snapshot unusable ({type(e).__name__}: {e}): iteration {self.start} collects afresh")
             return None
-        return record
 
     def _resume_iteration(self, it: int, tree, meta: dict) -> None:
         self._set_state(tree)
@@ -188,6 +189,7 @@ class Trainer:
 
     def _snapshot(self, it: int, progress, stats: dict | None = None) -> None:
         save_progress(self.progress_dir, it, progress, self.buffer.state_dict(), stats)
+        self.buffer.release()  # the shards only the replaced snapshot listed
 
     def _collect(self, it: int, keys) -> dict:
         """Collects iteration ``it`` (or goes on with its snapshot), then records it as collected
@@ -195,18 +197,32 @@ class Trainer:
         pending, self.pending = self.pending, None
         if pending is not None and pending["stats"] is not None:
             return pending["stats"]
-        if pending is None:
-            self.buffer.clear()
         scenes = self.cfg.scenes_for(it)
-        stats = self.collector.collect(
-            self.state.params, scenes, self.buffer, keys["collect"], desc=f"iter {it} collect",
-            start=pending and pending["progress"], snapshot=lambda p: self._snapshot(it, p),
-            snapshot_s=SNAPSHOT_S, stop=self._past_deadline)
+        try:
+            stats = self._run_collection(it, keys, scenes, pending and pending["progress"])
+        except SnapshotMismatch as e:
+            tqdm.write(f"collection snapshot unusable ({e}): iteration {it} collects afresh")
+            stats = self._run_collection(it, keys, scenes, None)
         if not math.isfinite(stats["mean_reward"]):
             raise TrainingDiverged(f"non-finite reward while collecting iteration {it}")
         stats |= {"scenes": list(scenes)}
         self._snapshot(it, None, stats)
         return stats
+
+    def _run_collection(self, it: int, keys, scenes, start) -> dict:
+        if start is None:
+            clear_progress(self.progress_dir)
+            self.buffer.clear()
+        return self.collector.collect(
+            self.state.params, scenes, self.buffer, keys["collect"], desc=f"iter {it} collect", start=start,
+            snapshot=lambda p: self._snapshot(it, p), snapshot_s=SNAPSHOT_S, stop=self._past_deadline)
+
+    def _check_update_fits(self, it: int) -> None:
+        """After collecting in this call: DeadlineReached if the last update would not end in time
+        (the next call, resuming at the collected stage, starts with it)."""
+        need = max([r.get("update_time_s", 0.0) for r in self.log.read()], default=0.0)
+        if self.deadline is not None and time.monotonic() + need > self.deadline:
+            raise DeadlineReached(f"iteration {it} collected; its update (about {need:.0f} s) is left for the resume")
 
     def _score(self, eval_groups, key) -> float:
         s = float(self.score(self.state.params, eval_groups, key))
@@ -231,7 +247,7 @@ class Trainer:
         history = []
         with tqdm(total=total, desc=f"iter {it} update", leave=False) as bar:
             for chunk in _chunks(batches, cfg.eval_every):
-                if history and self._past_deadline():
+                if self._past_deadline():
                     raise DeadlineReached(f"update of iteration {it} stopped (it restarts on resume)")
                 self.state, metrics = self.update(self.state, _stack(chunk), keys["update"])
                 metrics = jax.device_get(metrics)
@@ -251,7 +267,10 @@ class Trainer:
 
     def iteration(self, it: int) -> dict:
         keys = _keys(self.cfg.seed, it)
+        collected_earlier = self.pending is not None and self.pending["stats"] is not None
         record = {"iteration": it} | self._collect(it, keys)
+        if not collected_earlier:
+            self._check_update_fits(it)
         t0 = time.perf_counter()
         record |= self._update(it, keys)
         self._set_state(self.best_tree)  # the next iteration starts from the best
@@ -267,14 +286,14 @@ class Trainer:
         return record
 
     def run(self, deadline: float | None = None) -> list[dict]:
-        """The remaining iterations. With ``deadline`` (``time.monotonic()`` seconds) no fresh
-        iteration starts unless the longest one so far (earlier calls' included) would end before
-        it, and one running at the deadline stops there (collection snapshotted; resume goes on)."""
+        """The remaining iterations. With ``deadline`` (``time.monotonic()`` seconds) an iteration
+        running at the deadline stops there (its collection snapshotted, or its update left whole
+        for the resume); none starts afresh within ``SNAPSHOT_S`` of it."""
         self.deadline = deadline
-        out, longest = [], max([r.get("iteration_s", 0.0) for r in self.log.read()], default=0.0)
+        out = []
         for it in tqdm(range(self.start, self.cfg.iterations), desc="GRPO iterations",
                        initial=self.start, total=self.cfg.iterations):
-            if self.pending is None and deadline is not None and time.monotonic() + longest > deadline:
+            if self.pending is None and deadline is not None and time.monotonic() + SNAPSHOT_S > deadline:
                 tqdm.write(f"stopping before iteration {it}: too little time left (resume continues)")
                 return out
             try:
@@ -285,7 +304,6 @@ class Trainer:
                 self.pending = self._pending_collection()
                 return out
             self.start = it + 1
-            longest = max(longest, out[-1]["iteration_s"])
         shutil.rmtree(self.run_dir / "buffer", ignore_errors=True)
         return out
 

@@ -130,7 +130,7 @@ def metrics(state: EnvState, tick: float) -> dict[str, jax.Array]:
     geo = state.episode.geodesic
     spl = success * geo / jnp.maximum(jnp.maximum(state.path_length, geo), 1e-6)
     return {"success": success, "spl": spl, "collisions": state.collisions.astype(jnp.float32),
-            "path_length": state.path_length, "time": state.steps * tick,
+            "path_length": state.path_length, "time": (state.steps * tick).astype(jnp.float32),  # not weak-typed
             "distance": jnp.linalg.norm(state.pose[..., :2] - state.episode.goal, axis=-1)}
 
 

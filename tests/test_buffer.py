@@ -100,7 +100,9 @@ def test_pinned_shards_deleted_at_next_snapshot(tmp_path):
     buf.state_dict()
     fill(buf, [1, 1, 1])
     assert shard_files(tmp_path) == ["shard_000000.npy", "shard_000001.npy"]
-    buf.state_dict()
+    buf.state_dict()  # the first snapshot is still the one on disk ...
+    assert shard_files(tmp_path) == ["shard_000000.npy", "shard_000001.npy", "shard_000002.npy"]
+    buf.release()  # ... until the second is persisted
     assert shard_files(tmp_path) == ["shard_000001.npy", "shard_000002.npy"]
     assert len(buf) == 3
 

@@ -80,3 +80,34 @@ def test_a_collection_snapshot_round_trips_exactly(tmp_path):
         collect.load_progress(tmp_path)
     collect.save_progress(tmp_path, 3, None, {"shards": ["a"]}, stats={"ticks": 12})  # collected
     assert collect.load_progress(tmp_path)["stats"] == {"ticks": 12} and not list(tmp_path.glob("state_*"))
+
+
+def test_a_stopped_collection_goes_on_exactly(tmp_path):
+    """Stopped after 3 ticks, snapshotted to disk and continued with a reloaded buffer, a collection
+    gives the uninterrupted one's statistics and groups, on the same compiled tick."""
+    import numpy as np
+
+    cfg = train.tiny()
+    pcfg = policy_preset(cfg.policy)
+    params = init_params(pcfg, jax.random.key(0))
+    scenes, key = cfg.scenes_for(0), jax.random.key(3)
+    collector = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
+    whole = GroupBuffer(tmp_path / "whole", cfg.grpo.capacity_episodes, shard_groups=4)
+    expected = collector.collect(params, scenes, whole, key)
+
+    part = GroupBuffer(tmp_path / "part", cfg.grpo.capacity_episodes, shard_groups=4)
+    looks = iter(range(1, 100))
+    save = lambda p: collect.save_progress(tmp_path / "snap", 0, p, part.state_dict())
+    with pytest.raises(collect.DeadlineReached, match="after 3 ticks"):
+        collector.collect(params, scenes, part, key, snapshot=save, stop=lambda: next(looks) >= 3)
+    record = collect.load_progress(tmp_path / "snap", 0)
+    again = GroupBuffer(tmp_path / "part", cfg.grpo.capacity_episodes, shard_groups=4)
+    again.load(record["buffer"])
+    got = collector.collect(params, scenes, again, key, start=record["progress"])
+    drop = lambda d: {k: v for k, v in d.items() if k != "collect_time_s"}
+    assert drop(got) == drop(expected) and got["ticks"] > 3
+    assert again.episodes == whole.episodes and len(again) == len(whole)
+    a, b = whole.get(np.arange(len(whole))), again.get(np.arange(len(again)))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert collector._env(scenes)[1]._cache_size() == 1  # a restored state compiles nothing new

@@ -52,7 +52,7 @@ def test_stopped_training_resumes_and_counts_as_not_done(tmp_path):
     protocol = main_result.Protocol(**{**TINY.__dict__, "train_overrides": {"iterations": 2}})
     job = main_result.Job("train", "cluttered-easy", 7)
     runs = tmp_path / "runs"
-    main_result.run_job(protocol, job, tmp_path, runs, deadline=time.monotonic() + 1.0)  # one iteration, then stops
+    main_result.run_job(protocol, job, tmp_path, runs, deadline=time.monotonic() + main_result.train.SNAPSHOT_S + 1)  # an iteration or part
     assert not main_result.done(protocol, job, tmp_path, runs)
     main_result.run_job(protocol, job, tmp_path, runs)
     assert main_result.done(protocol, job, tmp_path, runs)

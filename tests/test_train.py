@@ -43,7 +43,7 @@ def test_tiny_preset_runs_two_iterations_and_reward_rises(tiny_run):
 
 def stop_at_check(monkeypatch, n):
     """The trainer's deadline turns true at its n-th look (one look after each collection tick but
-    the last, then one before each chunk of minibatches but the first)."""
+    the last, then one before each chunk of minibatches)."""
     looks = iter(range(1, 10**9))
     monkeypatch.setattr(train.Trainer, "_past_deadline", lambda self: next(looks) >= n)
 
@@ -142,3 +142,17 @@ def test_dry_run_counts_trainable_parameters(capsys):
     from experiments.train_grpo import main
     assert main(["--preset", "paper", "--dry-run"]) == 0
     assert "11,834,115" in capsys.readouterr().out
+
+
+def test_an_update_that_would_overrun_the_deadline_is_left_for_the_resume():
+    from types import SimpleNamespace
+
+    from jaxnav.runlog import DeadlineReached
+    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: [{"update_time_s": 100.0}, {}]),
+                              deadline=time.monotonic() + 50)
+    with pytest.raises(DeadlineReached, match="about 100 s"):
+        train.Trainer._check_update_fits(trainer, 3)
+    trainer.deadline = time.monotonic() + 500
+    train.Trainer._check_update_fits(trainer, 3)  # fits
+    trainer.deadline = None
+    train.Trainer._check_update_fits(trainer, 3)

@@ -101,19 +101,19 @@ def _keys(seed: int, iteration: int) -> dict:
 
 
 @functools.lru_cache(maxsize=8)
-def make_scorer(policy_cfg: PolicyConfig, cfg: TrainConfig):
-    """Jitted mean reward of fresh samples on stored observations (memory, goal, grids); one per
-    config and process."""
+def make_scorer(policy_cfg: PolicyConfig, precision: str, reward_cfg: reward.RewardConfig):
+    """Jitted mean reward of fresh samples on stored observations (memory, goal, grids), sampled in
+    ``precision`` as the collection samples; one per policy, precision and reward config and
+    process (runs that differ only in seed or schedule share it)."""
 
     @jax.jit
     def score(params, groups, key):
         n, g = groups["rewards"].shape
         noise = sampler.draw_noise(key, policy_cfg, n, g)
-        with sampler.precision_scope(cfg.collect.precision):  # scored as sampled
-            actions, _, _ = sampler.denoise(params, policy_cfg, groups["memory"], groups["goal_embed"], noise,
-                                            cfg.collect.precision)
+        with sampler.precision_scope(precision):
+            actions, _, _ = sampler.denoise(params, policy_cfg, groups["memory"], groups["goal_embed"], noise, precision)
         traj_xy = jnp.cumsum(actions / 4.0, axis=-2)[..., :2]
-        terms = jax.vmap(lambda t, goal, occ, infl: reward.reward_terms(t, goal, occ, infl, cfg.reward))(
+        terms = jax.vmap(lambda t, goal, occ, infl: reward.reward_terms(t, goal, occ, infl, reward_cfg))(
             traj_xy, groups["goal"], groups["occ"], groups["infl"])
         return reward.total(terms).mean()
 
@@ -133,7 +133,7 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.state = create_train_state(params, cfg.grpo)
         self.update = make_update(policy_cfg, cfg.grpo, cfg.update)
-        self.score = make_scorer(policy_cfg, cfg)
+        self.score = make_scorer(policy_cfg, cfg.collect.precision, cfg.reward)
         self.collector = Collector(policy_cfg, cfg.collect, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
         self.buffer = GroupBuffer(self.run_dir / "buffer", cfg.grpo.capacity_episodes)
         self.ckpt = Checkpoints(self.run_dir)

@@ -156,3 +156,13 @@ def test_an_update_that_would_overrun_the_deadline_is_left_for_the_resume():
     train.Trainer._check_update_fits(trainer, 3)  # fits
     trainer.deadline = None
     train.Trainer._check_update_fits(trainer, 3)
+
+
+def test_runs_that_differ_in_seed_share_the_compiled_scorer():
+    cfg = train.tiny()
+    other = dataclasses.replace(cfg, seed=cfg.seed + 1, iterations=cfg.iterations + 1)
+    pcfg = train.policy_preset(cfg.policy)
+    scorer = train.make_scorer(pcfg, cfg.collect.precision, cfg.reward)
+    assert train.make_scorer(pcfg, other.collect.precision, other.reward) is scorer
+    assert cfg.collect.precision != "float32"
+    assert train.make_scorer(pcfg, "float32", cfg.reward) is not scorer  # another precision, another program

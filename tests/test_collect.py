@@ -22,13 +22,14 @@ def test_windows_of_one_pool_share_one_compiled_tick(tmp_path):
     params = replicate(init_params(pcfg, jax.random.key(0)), data_mesh())  # as the trainer holds them
     collector = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=pool)
     buffer = GroupBuffer(tmp_path, cfg.grpo.capacity_episodes)
+    (reset, tick), second = (collector._env(w)[:2] for w in windows)  # the programs each window runs
+    assert second == (reset, tick)
+    before = reset._cache_size(), tick._cache_size()  # another test of this process may have compiled them
     for i, window in enumerate(windows):
         stats = collector.collect(params, window, buffer, jax.random.key(i))
         assert stats["episodes"] == cfg.collect.episodes
-    mine = [v for k, v in collect._PROGRAMS.items() if k[:4] == (pcfg, cfg.collect, cfg.reward, cfg.grpo)]
-    assert len(mine) == 1
-    (reset, tick), = mine
-    assert tick._cache_size() == 1 and reset._cache_size() == 1
+    for program, n in zip((reset, tick), before):
+        assert 1 <= program._cache_size() <= n + 1  # both windows: at most one compilation
     again = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=pool)  # e.g. a resumed run's
     assert again._env(windows[0])[1] is tick  # traced and compiled once per process
 

@@ -201,8 +201,14 @@ def seed_means(results, policy: str, family: str, split: str, seed: int) -> dict
     return summarize(json.loads(path.read_text()))
 
 
+def mean_std(values) -> str:
+    """``mean +- sample std`` (ddof 1) of one metric over seeds; ``+- -`` for a single seed."""
+    spread = f"{np.std(values, ddof=1):.3f}" if len(values) > 1 else "-"
+    return f"{np.mean(values):.3f} +- {spread}"
+
+
 def table(p: Protocol, results) -> str:
-    """Markdown: mean +- std over the seeds run, per family, split and policy; gains of GRPO-FT5;
+    """Markdown: mean +- sample std over the seeds run, per family, split and policy; gains of GRPO-FT5;
     the GRPO runs that diverged."""
     lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode |",
              "|---|---|---|---|---|---|---|---|"]
@@ -216,7 +222,7 @@ def table(p: Protocol, results) -> str:
                 if not evals:
                     lines.append(f"| {family} | {split} | {policy} | 0 | - | not run | | |")
                     continue
-                cells = [f"{np.mean([r[m] for r in evals]):.3f} +- {np.std([r[m] for r in evals]):.3f}" for m in METRICS]
+                cells = [mean_std([r[m] for r in evals]) for m in METRICS]
                 lines.append(f"| {family} | {split} | {policy} | {len(evals)} | {evals[0]['episodes']} | " + " | ".join(cells) + " |")
             paired = [s for s in p.seeds if s in by_seed["pretrained"] and s in by_seed["grpo-ft5"]]
             if paired:

@@ -43,6 +43,11 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     assert doc.read_text().count(main_result.TABLE_BEGIN) == 1 and doc.read_text().startswith("# Results\n\nintro")
 
 
+def test_spread_over_seeds_is_the_sample_std():
+    assert main_result.mean_std([0.5, 0.6, 0.7]) == "0.600 +- 0.100"  # sqrt(((-0.1)^2 + 0 + 0.1^2) / 2)
+    assert main_result.mean_std([0.25]) == "0.250 +- -"
+
+
 def test_table_marks_what_has_not_run(tmp_path):
     text = main_result.table(TINY, tmp_path)
     assert text.count("not run") == 4 and "minus pretrained" not in text

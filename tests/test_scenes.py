@@ -168,6 +168,12 @@ def test_episode_files_round_trip(tmp_path):
         ep.read_pairs(tmp_path / "bad.npy")
     with pytest.raises(ValueError, match="cannot read"):
         ep.read_pairs(tmp_path / "missing.npy")
+    np.save(tmp_path / "ints.npy", np.round(pairs).astype(np.int64))
+    with pytest.raises(ValueError, match="floating point.*int64"):
+        ep.read_pairs(tmp_path / "ints.npy")
+    np.savez(tmp_path / "pairs.npz", pairs=pairs)
+    with pytest.raises(ValueError, match="one .npy array.*NpzFile"):
+        ep.read_pairs(tmp_path / "pairs.npz")
     far = pairs.copy()
     far[2, 2:4] = 500.0  # a goal far outside the scene
     with pytest.raises(ValueError, match="pairs 2: goal not reachable"):

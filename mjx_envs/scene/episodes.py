@@ -45,6 +45,10 @@ def read_pairs(path) -> np.ndarray:
         a = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise ValueError(f"cannot read start/goal pairs from {path}: {e}") from e
+    if not isinstance(a, np.ndarray):
+        raise ValueError(f"{path}: expected one .npy array of start/goal pairs, got a {type(a).__name__}")
+    if not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{path}: start/goal pairs must be floating point (NavDP writes float64), got {a.dtype}")
     if a.ndim != 2 or a.shape[1] != 5 or a.shape[0] == 0:
         raise ValueError(f"{path}: expected an (N, 5) array [sx, sy, gx, gy, yaw], got shape {a.shape}")
     if not np.all(np.isfinite(a)):

@@ -249,4 +249,6 @@ def write_table(path, text: str) -> None:
         doc = head + block + rest.partition(TABLE_END)[2]
     else:
         doc = doc.rstrip("\n") + "\n\n" + block + "\n"
-    path.write_text(doc)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(doc)
+    os.replace(tmp, path)  # a kill mid-write leaves the old document

@@ -110,6 +110,8 @@ class CentredBest:
     """
 
     def __init__(self, window: int = 5):
+        if window < 1 or window % 2 == 0:
+            raise ValueError(f"the smoothing window must be a positive odd number of scores (centred), got {window}")
         self.half = window // 2
         self.scores: list[float] = []
         self._pending = deque(maxlen=self.half + 1)  # items not yet decided, oldest first

@@ -85,7 +85,7 @@ def tiny() -> TrainConfig:
         policy="tiny", iterations=2, scene_pool=("cluttered-easy:0", "cluttered-easy:1"), window=2,
         collect=CollectConfig(episodes=2, num_envs=2, max_episode_time=3.0, max_ticks=200, episodes_per_scene=8),
         grpo=GRPOConfig(lr=1e-3, minibatch_groups=16, epochs=2, capacity_episodes=16),
-        update=UpdateConfig(micro_groups=8), eval_every=2, eval_groups=16, best_window=2)
+        update=UpdateConfig(micro_groups=8), eval_every=2, eval_groups=16, best_window=3)
 
 
 TRAIN_PRESETS = {"paper": paper, "paper-home": paper_home, "tiny": tiny}
@@ -396,6 +396,9 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
     (with ``deadline``, see `Trainer.run`). A resumed run starts from its own policy unless
     ``policy`` is given, which must hold the same parameters (`check_resumable`)."""
     run = _resumable_run(run_dir) if resume else None
+    if not resume and _holds_a_run(run_dir):
+        raise FileExistsError(f"{run_dir} already holds a run (checkpoints, a collection snapshot or metrics): "
+                              "resume it, or start the new run in another directory")
     if run is not None and policy is None:
         policy = run["policy_source"]
     pcfg, params, source = initial_policy(cfg, policy)
@@ -408,6 +411,12 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
         return trainer.run(deadline)
     finally:
         trainer.close()
+
+
+def _holds_a_run(run_dir) -> bool:
+    d = Path(run_dir)
+    return (any((d / "checkpoints").glob("*")) or any((d / "best").glob("*"))
+            or (d / "collect" / "progress.json").exists() or (d / "metrics.jsonl").exists())
 
 
 def _resumable_run(run_dir) -> dict | None:

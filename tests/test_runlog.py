@@ -42,3 +42,6 @@ def test_centred_best_credits_each_item_with_its_neighbours_on_both_sides():
     short = CentredBest(5)
     short.add(2.0, "only")
     assert short.finish() == "only" and short.best == 2.0
+    for window in (0, 4):  # a centred window has an odd length
+        with pytest.raises(ValueError, match="positive odd"):
+            CentredBest(window)

@@ -119,6 +119,14 @@ def test_scored_observations_are_spread_over_the_buffer():
     assert train._spread(10, 4).tolist() == [0, 3, 6, 9] and train._spread(3, 64).tolist() == [0, 1, 2]
 
 
+def test_a_fresh_start_refuses_a_directory_that_holds_a_run(tiny_run):
+    run_dir, _ = tiny_run
+    before = {p: p.read_bytes() for p in (run_dir / "run.json", run_dir / "metrics.jsonl")}
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train.train(train.tiny(), run_dir)
+    assert {p: p.read_bytes() for p in before} == before  # nothing of the old run touched
+
+
 def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
     run_dir, _ = tiny_run
     for part in ("run.json", "checkpoints"):

@@ -4,6 +4,9 @@
     python -m experiments.train_grpo --preset paper --policy navdp.ckpt --out runs/paper [--resume]
     python -m experiments.train_grpo --preset paper --out runs/paper --max-minutes 9   # then --resume
     python -m experiments.train_grpo --preset paper --dry-run
+
+Exit status: 0 when every iteration is done, 3 (``UNFINISHED``) when ``--max-minutes`` stopped the
+run first (``--resume`` goes on), 1 on an error (a diverged run keeps its best checkpoint).
 """
 from __future__ import annotations
 
@@ -12,6 +15,9 @@ import sys
 import time
 
 from jaxnav import train
+from jaxnav.runlog import MetricsLog
+
+UNFINISHED = 3
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -53,6 +59,10 @@ def main(argv=None) -> int:
     for r in records:
         print(f"iteration {r['iteration']}: mean_reward {r['mean_reward']:.3f}  "
               f"SR {r.get('success_rate', float('nan')):.2f}  best_score {r['best_score']:.3f}")
+    done = {r["iteration"] for r in MetricsLog(args.out, tensorboard=False).read()}
+    if len(done) < cfg.iterations:
+        print(f"stopped after {len(done)} of {cfg.iterations} iterations: --resume continues")
+        return UNFINISHED
     return 0
 
 

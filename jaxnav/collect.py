@@ -145,6 +145,8 @@ class Collector:
                 state, groups, ended, info = tick(params, state, jax.random.fold_in(k_ticks, p.t))
                 if p.t % cfg.store_every == 0:
                     groups = jax.device_get(groups)
+                    if not np.isfinite(groups["rewards"]).all():
+                        raise NonFiniteRewards(f"non-finite candidate rewards at tick {p.t}")
                     buffer.add_batch(groups, p.episode_ids.copy())
                     p.reward_sum += float(groups["rewards"].mean()) * cfg.num_envs
                     p.groups_stored += cfg.num_envs
@@ -188,6 +190,10 @@ class Progress:
 
 def _is_key(x) -> bool:
     return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+class NonFiniteRewards(FloatingPointError):
+    """A stored group's rewards hold NaN or inf; raised at the tick, before the group is stored."""
 
 
 class SnapshotMismatch(ValueError):

@@ -38,8 +38,8 @@ from tqdm.auto import tqdm
 
 from jaxnav import freeze, pretrained, reward, sampler
 from jaxnav.buffer import GroupBuffer
-from jaxnav.collect import (Collector, CollectConfig, SnapshotMismatch, clear_progress, load_progress,
-                            save_progress)
+from jaxnav.collect import (Collector, CollectConfig, NonFiniteRewards, SnapshotMismatch, clear_progress,
+                            load_progress, save_progress)
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
 from jaxnav.grpo import GRPOConfig
 from jaxnav.runlog import CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics
@@ -199,10 +199,13 @@ class Trainer:
             return pending["stats"]
         scenes = self.cfg.scenes_for(it)
         try:
-            stats = self._run_collection(it, keys, scenes, pending and pending["progress"])
-        except SnapshotMismatch as e:
-            tqdm.write(f"collection snapshot unusable ({e}): iteration {it} collects afresh")
-            stats = self._run_collection(it, keys, scenes, None)
+            try:
+                stats = self._run_collection(it, keys, scenes, pending and pending["progress"])
+            except SnapshotMismatch as e:
+                tqdm.write(f"collection snapshot unusable ({e}): iteration {it} collects afresh")
+                stats = self._run_collection(it, keys, scenes, None)
+        except NonFiniteRewards as e:  # stopped at the first such tick, not after the whole collection
+            raise TrainingDiverged(f"non-finite reward while collecting iteration {it}: {e}") from e
         if not math.isfinite(stats["mean_reward"]):
             raise TrainingDiverged(f"non-finite reward while collecting iteration {it}")
         stats |= {"scenes": list(scenes)}

@@ -141,8 +141,8 @@ def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
 def test_non_finite_reward_stops_with_a_clear_error(tmp_path):
     cfg = train.tiny()
     cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, w_distance=float("nan")))
-    with pytest.raises(train.TrainingDiverged, match="non-finite reward"):
-        train.train(cfg, tmp_path)
+    with pytest.raises(train.TrainingDiverged, match="non-finite reward while collecting iteration 0: .* at tick 0"):
+        train.train(cfg, tmp_path)  # stopped at the first tick, not after the whole collection
     assert not (tmp_path / "best").exists() or not any((tmp_path / "best").iterdir())
 
 
@@ -150,6 +150,12 @@ def test_dry_run_counts_trainable_parameters(capsys):
     from experiments.train_grpo import main
     assert main(["--preset", "paper", "--dry-run"]) == 0
     assert "11,834,115" in capsys.readouterr().out
+
+
+def test_cli_exit_status_says_whether_the_run_is_finished(tiny_run, tmp_path):
+    from experiments.train_grpo import UNFINISHED, main
+    assert main(["--preset", "tiny", "--out", str(tmp_path), "--max-minutes", "0"]) == UNFINISHED  # no time left
+    assert main(["--preset", "tiny", "--out", str(tiny_run[0]), "--resume"]) == 0  # every iteration done
 
 
 def test_an_update_that_would_overrun_the_deadline_is_left_for_the_resume():

@@ -62,16 +62,17 @@ def bench(cfg, grpo_cfg, update_cfg, params, batches, reps: int) -> dict:
     batches = jax.device_put(batches, update.batch_sharding(mesh))
     key = jax.random.key(0)
     t0 = time.perf_counter()
-    compiled = fn.lower(state, batches, key).compile()
+    steps = np.int32(jax.tree.leaves(batches)[0].shape[0])  # every minibatch steps
+    compiled = fn.lower(state, batches, key, steps).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     xla_gib = None if mem is None else (mem.argument_size_in_bytes + mem.temp_size_in_bytes) / 2**30
-    state, first = compiled(state, batches, key)  # the params that sampled the chains: ratio ~1
+    state, first = compiled(state, batches, key, steps)  # the params that sampled the chains: ratio ~1
     first = jax.device_get(first)
 
     def run():
         nonlocal state
-        state, metrics = compiled(state, batches, key)
+        state, metrics = compiled(state, batches, key, steps)
         jax.block_until_ready((state, metrics))
 
     sec = median_time(run, reps, warmup=1)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import itertools
 import json
 import math
 import os
@@ -240,10 +239,8 @@ class Trainer:
         (`CentredBest`) of its own scores."""
         cfg = self.cfg
         eval_groups = self.buffer.get(_spread(len(self.buffer), cfg.eval_groups))
-        per_epoch = self.buffer.num_minibatches(cfg.grpo.minibatch_groups)
-        total = _round_up(per_epoch * cfg.grpo.epochs, cfg.eval_every)
-        batches = itertools.islice(self.buffer.sample_minibatches(
-            keys["update"], cfg.grpo.minibatch_groups, -(-total // per_epoch)), total)
+        total = self.buffer.num_minibatches(cfg.grpo.minibatch_groups) * cfg.grpo.epochs
+        batches = self.buffer.sample_minibatches(keys["update"], cfg.grpo.minibatch_groups, cfg.grpo.epochs)
         best, t0 = CentredBest(cfg.best_window), time.perf_counter()
         start_score = self._score(eval_groups, keys["score"])
         best.add(start_score, jax.device_get(_trainable_tree(self.state)))
@@ -252,8 +249,10 @@ class Trainer:
             for chunk in _chunks(batches, cfg.eval_every):
                 if self._past_deadline():
                     raise DeadlineReached(f"update of iteration {it} stopped (it restarts on resume)")
-                self.state, metrics = self.update(self.state, _stack(chunk), keys["update"])
-                metrics = jax.device_get(metrics)
+                # a shorter last chunk is padded (no steps taken) so that one program runs every chunk
+                padded = chunk + [chunk[-1]] * (cfg.eval_every - len(chunk))
+                self.state, metrics = self.update(self.state, _stack(padded), keys["update"], len(chunk))
+                metrics = jax.tree.map(lambda x: x[:len(chunk)], jax.device_get(metrics))
                 try:
                     check_finite(metrics)
                 except FloatingPointError as e:
@@ -266,6 +265,7 @@ class Trainer:
         return {k: float(np.mean(v)) for k, v in merged.items() if k != "finite"} | {
             "start_score": start_score, "scores": best.scores[1:], "best_score": best.best,
             "best_at": best.best_index, "update_time_s": time.perf_counter() - t0,
+            "buffer_groups": len(self.buffer), "minibatches": total,
             "ratio_first": float(np.atleast_1d(history[0]["ratio_mean"])[0])}
 
     def iteration(self, it: int) -> dict:
@@ -313,12 +313,6 @@ class Trainer:
     def close(self) -> None:
         self.ckpt.close()
         self.log.close()
-
-
-def _round_up(n: int, k: int) -> int:
-    """Minibatches per iteration: E epochs' worth, rounded up to whole chunks of U so every
-    update call has the same shape (one compilation); the extra ones come from further epochs."""
-    return -(-n // k) * k
 
 
 def _spread(n: int, k: int) -> np.ndarray:

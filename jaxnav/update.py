@@ -149,11 +149,13 @@ def _from_micro(x):
 @functools.lru_cache(maxsize=8)
 def make_update(policy_cfg: PolicyConfig, grpo_cfg: GRPOConfig, update_cfg: UpdateConfig = UpdateConfig(),
                 mesh: Mesh | None = None):
-    """``update(state, batches, key) -> (state, metrics)``, jitted with the state donated; one
-    per configuration and process (trainers of one process share its compiled programs).
+    """``update(state, batches, key, steps=None) -> (state, metrics)``, jitted with the state
+    donated; one per configuration and process (trainers of one process share its compiled programs).
 
     batches: the layout above stacked to [S, M, ...] (numpy is fine; several processes: use
-    `shard_batches`). key is unused (the chains are stored and the minibatches arrive
+    `shard_batches`). Only the first ``steps`` minibatches (default all S) step the state: a
+    shorter last chunk is padded to S and runs in the same compiled program; the padding's
+    metrics are computed and to be dropped. key is unused (the chains are stored and the minibatches arrive
     shuffled); it keeps the ``update(state, batch, key)`` signature. metrics: one entry per
     minibatch, each [S]: grpo_loss's metrics (loss, approx_kl, clip_fraction, ratio and
     advantage stats), reward_metrics (zero_spread_fraction, ...), grad_norm (before the
@@ -199,7 +201,8 @@ def make_update(policy_cfg: PolicyConfig, grpo_cfg: GRPOConfig, update_cfg: Upda
         grads, aux = jax.lax.scan(accumulate, zeros, micro)
         return jax.tree.map(lambda g: g / n_micro, grads), jax.tree.map(_from_micro, aux)
 
-    def minibatch_step(state, b):
+    def minibatch_step(state, xs):
+        b, step_it = xs
         grads, (logp_new, logp_ref) = minibatch_grads(state, b)
         _, metrics = grpo_loss(logp_new, b["logp_old"], advantages(b["rewards"]), grpo_cfg, logp_ref)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
@@ -207,16 +210,27 @@ def make_update(policy_cfg: PolicyConfig, grpo_cfg: GRPOConfig, update_cfg: Upda
                                 step=state.step + 1)
         grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(b["rewards"]).all() & jnp.isfinite(metrics["loss"]) & jnp.isfinite(grad_norm)
-        state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), stepped, state)
+        state = jax.tree.map(lambda new, old: jnp.where(finite & step_it, new, old), stepped, state)
         return state, metrics | reward_metrics(b["rewards"]) | {"grad_norm": grad_norm, "finite": finite}
 
-    def update(state: TrainState, batches: dict, key: jax.Array):
+    def scan_update(state: TrainState, batches: dict, key: jax.Array, steps: jax.Array):
         del key
-        return jax.lax.scan(minibatch_step, state, {k: batches[k] for k in BATCH_KEYS})
+        n = batches["rewards"].shape[0]
+        return jax.lax.scan(minibatch_step, state, ({k: batches[k] for k in BATCH_KEYS}, jnp.arange(n) < steps))
 
     replicated = NamedSharding(mesh, P())
-    return jax.jit(update, in_shardings=(replicated, batch_sharding(mesh), replicated),
-                   out_shardings=(replicated, replicated), donate_argnums=0)
+    jitted = jax.jit(scan_update, in_shardings=(replicated, batch_sharding(mesh), replicated, replicated),
+                     out_shardings=(replicated, replicated), donate_argnums=0)
+
+    def steps_of(batches, steps):
+        return np.int32(len(batches["rewards"]) if steps is None else steps)
+
+    def update(state: TrainState, batches: dict, key: jax.Array, steps: int | None = None):
+        return jitted(state, batches, key, steps_of(batches, steps))
+
+    # the compiled program then takes ``steps`` as a fourth argument
+    update.lower = lambda state, batches, key, steps=None: jitted.lower(state, batches, key, steps_of(batches, steps))
+    return update
 
 
 def check_finite(metrics) -> None:

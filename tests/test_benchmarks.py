@@ -70,3 +70,11 @@ def test_grpo_iteration_benchmark_trains_the_given_policy_and_reports_the_last_i
     out = capsys.readouterr().out
     assert calls == [(3, "random:tiny:3")] and "policy `random:tiny:3`" in out and "figures of iteration 2" in out
     assert "| 64 | 4 | 2.0 | 32.0 | 4.0 | 32.0 |" in out  # 64 groups in 2 s; 2 epochs x 64 groups in 4 s
+
+
+def test_grpo_update_benchmark_runs_its_quick_configuration(capsys):
+    from benchmarks import grpo_update
+    grpo_update.main(["--quick", "--reps", "1", "--micro-groups", "8"])
+    out = capsys.readouterr().out
+    row = next(l for l in out.splitlines() if l.startswith("| full | float32 | 8 |"))
+    assert row.endswith("| 0.0e+00 | 0.000 |")  # first ratio exactly 1: kl0 0, nothing clipped

@@ -36,6 +36,10 @@ def test_tiny_preset_runs_two_iterations_and_reward_rises(tiny_run):
     lines = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [l["iteration"] for l in lines] == [0, 1] and all("mean_reward" in l for l in lines)
     assert (run_dir / "metrics.png").exists() and (run_dir / "best").is_dir() and (run_dir / "tb").is_dir()
+    cfg = train.tiny()
+    for r in records:  # exactly E epochs of minibatches; a score after each chunk of U
+        assert r["minibatches"] == -(-r["buffer_groups"] // cfg.grpo.minibatch_groups) * cfg.grpo.epochs
+        assert len(r["scores"]) == -(-r["minibatches"] // cfg.eval_every)
     for r in records:  # the first minibatch's ratio: same params that sampled the chains
         assert r["ratio_first"] == pytest.approx(1.0, abs=1e-4)
         assert 0.0 <= r["clip_fraction"] <= 1.0 and math.isfinite(r["approx_kl"])

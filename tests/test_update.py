@@ -111,6 +111,20 @@ def test_micro_batching_is_exact(setup):
     assert moved > 1e-3  # the params moved far more than the tolerance
 
 
+def test_padding_minibatches_take_no_step(setup):
+    """A chunk of 2 minibatches padded to S = 4 with steps=2 ends where 2 minibatches alone end."""
+    params, _, groups, upd = setup
+    batches = stack(groups, two_epochs(3))
+    padded = jax.tree.map(lambda x: np.concatenate([x[:2], x[1:2], x[1:2]]), batches)
+    s_pad, m_pad = jax.device_get(upd(update.create_train_state(params, GCFG), padded, jax.random.key(0), 2))
+    s_two, m_two = jax.device_get(upd(update.create_train_state(params, GCFG), jax.tree.map(lambda x: x[:2], batches),
+                                      jax.random.key(0)))
+    assert int(s_pad.step) == 2 and m_pad["loss"].shape == (S,)
+    np.testing.assert_allclose(m_pad["loss"][:2], m_two["loss"], rtol=0, atol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-7), s_pad.trainable, s_two.trainable)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-7), s_pad.opt_state, s_two.opt_state)
+
+
 def test_nan_is_reported_and_skipped(setup):
     params, _, groups, upd = setup
     batches = stack(groups, two_epochs(2))

@@ -64,7 +64,7 @@ def configs(args) -> tuple[train.TrainConfig, evaluate.EvalConfig]:
                               max_episode_time=args.max_time, episodes_per_scene=8, precision="float32"),
         # lr 10x the paper's, so that one short iteration moves the policy
         grpo=GRPOConfig(lr=1e-4, minibatch_groups=16, epochs=1, capacity_episodes=16),
-        update=UpdateConfig(micro_groups=8, precision="float32"), eval_every=2, eval_groups=16, best_window=2)
+        update=UpdateConfig(micro_groups=8, precision="float32"), eval_every=2, eval_groups=16, best_window=3)
     return cfg, ecfg
 
 

@@ -63,6 +63,10 @@ class TrainConfig:
     best_window: int = 5  # scores smoothed over this many evaluations
     seed: int = 0
 
+    def __post_init__(self):
+        if self.best_window < 1 or self.best_window % 2 == 0:
+            raise ValueError(f"best_window must be a positive odd number (a centred window), got {self.best_window}")
+
     def scenes_for(self, iteration: int) -> tuple[str, ...]:
         """The rolling window of iteration ``iteration``."""
         n = len(self.scene_pool)

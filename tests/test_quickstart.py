@@ -26,6 +26,21 @@ def test_quickstart_tiny_end_to_end(tmp_path, capsys):
     assert "| GRPO-FT5 | 2 |" in capsys.readouterr().out
 
 
+def test_default_configs_are_valid():
+    """The README's main command builds these (its end-to-end run takes ~10 min: not a test)."""
+    cfg, ecfg = quickstart.configs(quickstart.parse([]))
+    assert cfg.best_window % 2 == 1 and cfg.policy == "navdp" and ecfg.pictures == 1
+
+
+def test_quickstart_default_path_with_the_shipped_policy(tmp_path):
+    """The main command's own configs and the shipped policy, cut to one 0.3-s episode per run."""
+    out = tmp_path / "qs"
+    assert quickstart.main(["--out", str(out), "--eval-scenes", "cluttered-easy:100", "--eval-episodes", "1",
+                            "--max-time", "0.3", "--train-episodes", "1", "--num-envs", "1"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["policy"] == str(pretrained.path()) and summary["episodes"] == 1
+
+
 def test_missing_policy_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="cannot load policy"):
         quickstart.main(["--policy", str(tmp_path / "nope"), "--out", str(tmp_path / "qs")])

@@ -109,3 +109,11 @@ def test_asking_for_more_episodes_than_a_scene_has_is_refused(tmp_path):
     cfg = evaluate.EvalConfig(episodes_per_scene=3, max_episode_time=1.0)
     with pytest.raises(ValueError, match="has 2 episodes, fewer than the 3"):
         evaluate.evaluate(None, tiny(), (f"cluttered-hard:100?episodes={pairs}",), [0], cfg, tmp_path)
+
+
+def test_critic_range_probe_runs_on_a_tiny_policy(capsys):
+    from experiments import critic_range
+    assert critic_range.main(["--policy", "random:tiny:0", "--scene", "cluttered-easy:0", "--episodes", "2",
+                              "--ticks", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "best candidate's critic: min" in out and "stop rule (best < -3.0) fires" in out

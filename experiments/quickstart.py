@@ -98,9 +98,10 @@ def run(args, source: str, pcfg, params) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cfg, ecfg = configs(args)
     specs = tuple(s for s in args.eval_scenes.split(",") if s)
+    for part in ("before", "train", "after"):  # a fresh run: nothing of an earlier one in the same --out
+        shutil.rmtree(out / part, ignore_errors=True)
     t0 = time.perf_counter()
     before = evaluate.evaluate(params, pcfg, specs, [args.seed], ecfg, out / "before")["mean"]
-    shutil.rmtree(out / "train", ignore_errors=True)  # a fresh run: no best checkpoint of an earlier one
     train.train(cfg, out / "train", policy=source)
     _, tuned = train.load_run_policy(out / "train")
     after = evaluate.evaluate(tuned, pcfg, specs, [args.seed], ecfg, out / "after")["mean"]

@@ -462,6 +462,24 @@ def _tree(state: PretrainState) -> dict:
     return {"step": state.step, "params": state.params, "opt_state": state.opt_state}
 
 
+def _changed(prefix: str, old: dict, new: dict, skip=()) -> list[str]:
+    return [f"{prefix}.{k}" for k in sorted(old.keys() | new.keys()) if k not in skip and old.get(k) != new.get(k)]
+
+
+def check_resumable(run_dir, cfg: PolicyConfig, pcfg: PretrainConfig, samples: int) -> None:
+    """Refuse to resume a run made with other settings or data (``steps`` may grow: the schedule
+    and the batches do not depend on it)."""
+    path = Path(run_dir) / "run.json"
+    if not path.exists():
+        return
+    run = json.loads(path.read_text())
+    diff = _changed("pretrain", run["pretrain"], to_dict(pcfg), skip=("steps",))
+    diff += _changed("policy_config", run["policy_config"], to_dict(cfg))
+    diff += [] if run["samples"] == samples else [f"samples ({run['samples']} then, {samples} now)"]
+    if diff:
+        raise ValueError(f"cannot resume {run_dir}: it was made with other settings or data ({', '.join(diff)})")
+
+
 def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume: bool = False,
              params=None, time_limit_s: float | None = None) -> PretrainState:
     """Train for ``pcfg.steps`` steps (from random init or ``params``); checkpoints, metrics.jsonl, loss.png.
@@ -478,6 +496,8 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
     tqdm.write(f"loaded {len(data['scene'])} samples from {data_dir} in {time.perf_counter() - t0:.1f} s")
     key = jax.random.key(pcfg.seed)
     state = create_state(init_params(cfg, key) if params is None else params, pcfg)
+    if resume:
+        check_resumable(run_dir, cfg, pcfg, len(data["scene"]))
     ckpt, log = Checkpoints(run_dir), MetricsLog(run_dir)
     if resume and (restored := ckpt.restore(_tree(state))) is not None:
         tree = jax.device_get(restored[1])  # host arrays: the step program is the same as a fresh run's

@@ -131,6 +131,10 @@ def test_pretrain_resume(data_dir, params, tmp_path):
     assert [r["step"] for r in records] == [1, 2, 3]
     assert records[2]["elapsed_s"] > 1000.0  # wall time adds up across the resumed call
     assert (tmp_path / "loss.png").exists()
+    with pytest.raises(ValueError, match=r"other settings or data \(pretrain.lr\)"):
+        pretrain.pretrain(CFG, pcfg.replace(steps=4, lr=pcfg.lr * 2), data_dir, tmp_path, resume=True, params=params)
+    with pytest.raises(ValueError, match=r"policy_config.decoder_depth"):
+        pretrain.pretrain(CFG.replace(decoder_depth=CFG.decoder_depth + 1), pcfg, data_dir, tmp_path, resume=True)
 
 
 def test_time_limit_stops_with_a_checkpoint_and_export_loads(data_dir, params, tmp_path):

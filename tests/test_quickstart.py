@@ -24,6 +24,11 @@ def test_quickstart_tiny_end_to_end(tmp_path, capsys):
     assert (out / "train" / "metrics.png").exists() and (out / "before_after.png").exists()
     assert list((out / "before").glob("bundle_*.png"))
     assert "| GRPO-FT5 | 2 |" in capsys.readouterr().out
+    stale = out / "before" / "bundle_seed99_tick0.png"
+    stale.write_bytes(b"an earlier run's picture")
+    assert quickstart.main(["--tiny", "--out", str(out), "--eval-scenes", "cluttered-easy:0",
+                            "--eval-episodes", "2", "--max-time", "1"]) == 0
+    assert not stale.exists() and list((out / "before").glob("bundle_*.png"))  # nothing left of the earlier run
 
 
 def test_default_configs_are_valid():

@@ -32,6 +32,12 @@ class GRPOConfig:
     freeze: str = "FT5"  # a `jaxnav.freeze.PRESETS` key
     capacity_episodes: int = 128  # group buffer: the latest episodes kept
 
+    def __post_init__(self):
+        if not self.std_floor > 0:  # the ratio's last step (t = 0) has std 0 without the floor
+            raise ValueError(f"std_floor must be > 0 (the deterministic t = 0 step is in every ratio), got {self.std_floor}")
+        if self.k_prime < 1:
+            raise ValueError(f"k_prime must be >= 1, got {self.k_prime}")
+
 
 def zero_spread(rewards: jax.Array) -> jax.Array:
     """(B,) bool: groups whose G rewards are all equal. rewards: (B, G)."""

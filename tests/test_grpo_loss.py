@@ -91,3 +91,9 @@ def test_kl_penalty():
     assert float(loss0) == 0.0 and float(m0["kl_ref"]) == pytest.approx(kl, rel=1e-6)
     with pytest.raises(ValueError):
         grpo_loss(new, new, adv, cfg)
+
+
+@pytest.mark.parametrize("bad, match", [({"std_floor": 0.0}, "std_floor must be > 0"), ({"k_prime": 0}, "k_prime")])
+def test_config_refuses_a_ratio_it_cannot_compute(bad, match):
+    with pytest.raises(ValueError, match=match):
+        GRPOConfig(**bad)

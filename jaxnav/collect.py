@@ -166,6 +166,9 @@ class Collector:
                 if halt:
                     raise DeadlineReached(f"collection stopped after {p.t} ticks, {len(p.finished)} episodes")
         buffer.flush()
+        if len(p.finished) < cfg.episodes:
+            tqdm.write(f"{desc}: max_ticks ({cfg.max_ticks}) reached with {len(p.finished)} of {cfg.episodes} episodes "
+                       "finished; the update uses the groups stored so far")
         return summarize(p.finished[:cfg.episodes]) | {
             "mean_reward": p.reward_sum / max(p.groups_stored, 1), "groups": p.groups_stored, "ticks": p.t,
             "collect_time_s": p.seconds + time.perf_counter() - t0}

@@ -112,3 +112,13 @@ def test_a_stopped_collection_goes_on_exactly(tmp_path):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
     assert collector._env(scenes)[1]._cache_size() == 1  # a restored state compiles nothing new
+
+
+def test_a_collection_cut_short_by_max_ticks_says_so(tmp_path, capsys):
+    cfg = train.tiny()
+    collect_cfg = dataclasses.replace(cfg.collect, max_ticks=2)
+    pcfg = policy_preset(cfg.policy)
+    stats = collect.Collector(pcfg, collect_cfg, cfg.reward, cfg.grpo).collect(
+        init_params(pcfg, jax.random.key(0)), ("cluttered-easy:0",), GroupBuffer(tmp_path, 8), jax.random.key(1))
+    assert stats["ticks"] == 2 and stats["episodes"] < collect_cfg.episodes
+    assert f"max_ticks (2) reached with {stats['episodes']} of {collect_cfg.episodes} episodes" in capsys.readouterr().out

@@ -1,6 +1,6 @@
 """Quickstart: the shipped pretrained policy, evaluated before and after a short GRPO fine-tune.
 
-    python -m experiments.quickstart [--out runs/quickstart]          # 8-9 min on a 2-core CPU
+    python -m experiments.quickstart [--out runs/quickstart]          # 9-11 min on a 2-core CPU (9 min 49 s measured)
     python -m experiments.quickstart --iterations 2 --eval-episodes 4 # longer
     python -m experiments.quickstart --tiny --max-time 1               # minutes: the code path only
 

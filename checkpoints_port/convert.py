@@ -8,14 +8,13 @@ complete conversion.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import ml_dtypes
 import numpy as np
 
 from jaxnav.config import PolicyConfig, policy_from_dict, to_dict
+from jaxnav.fileio import atomic_write
 
 from .mapping import check_state_dict, expected_torch_shapes, flax_to_torch, infer_config, torch_to_flax
 from .torch_reader import CheckpointError, read_state_dict
@@ -27,16 +26,6 @@ EXTRAS = "extras.npz"
 _DTYPES_KEY = "__dtypes__"  # extras.npz: json {key: dtype name} for dtypes npz cannot store (bfloat16)
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(file)`` on a temp file beside ``path``, then rename it into place."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def _save_extras(path: Path, extras: dict) -> None:
@@ -48,7 +37,7 @@ def _save_extras(path: Path, extras: dict) -> None:
             arr = arr.view(f"u{arr.itemsize}")
         arrays[key] = arr
     arrays[_DTYPES_KEY] = np.array(json.dumps(dtypes))
-    _atomic_write(path, lambda f: np.savez(f, **arrays))
+    atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
 def _load_extras(path: Path) -> dict:
@@ -76,7 +65,7 @@ def save_converted(out_dir, cfg: PolicyConfig, params: dict, extras: dict | None
     ckptr.wait_until_finished()
     ckptr.close()
     _save_extras(out / EXTRAS, extras or {})
-    _atomic_write(out / CONFIG, lambda f: f.write(json.dumps(to_dict(cfg), indent=2).encode()))
+    atomic_write(out / CONFIG, lambda f: f.write(json.dumps(to_dict(cfg), indent=2).encode()))
 
 
 def load_converted(path) -> tuple[PolicyConfig, dict, dict]:

@@ -6,15 +6,15 @@ The pickle is emitted opcode by opcode (protocol 2, as torch writes it) so that 
 """
 from __future__ import annotations
 
-import os
 import pickle
 import struct
-import tempfile
 import zipfile
 from pathlib import Path
 
 import ml_dtypes
 import numpy as np
+
+from jaxnav.fileio import atomic_write
 
 from .torch_reader import CheckpointError
 
@@ -131,12 +131,10 @@ def write_state_dict(state_dict, path) -> None:
     """Write ``{key: array}`` to ``path`` as a flat torch state_dict (atomically)."""
     path = Path(path)
     records = _records(state_dict)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
+
+    def write(f):
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as zf:
             for name, data in records:
                 _write_aligned(zf, name, data)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+
+    atomic_write(path, write)

@@ -15,13 +15,14 @@ loadable until the next is written).
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Iterator
 
 import jax
 import numpy as np
 from flax import traverse_util
+
+from jaxnav.fileio import atomic_write
 
 _SEP = "/"
 _PREFIX = "shard_"
@@ -141,12 +142,7 @@ class GroupBuffer:
         episodes = self._cache_episodes[: self._n].copy()
         if self._alive(episodes).any():
             name = f"{_PREFIX}{self._next_shard:06d}.npy"
-            tmp = self.directory / (name + ".tmp")
-            with open(tmp, "wb") as f:
-                np.save(f, self._cache[: self._n])
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.directory / name)
+            atomic_write(self.directory / name, lambda f: np.save(f, self._cache[: self._n]))
             self._shards.append((name, episodes))
             self._next_shard += 1
         self._n = 0

@@ -10,7 +10,6 @@ have finished. A collection can stop at a deadline and go on later exactly where
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ from tqdm.auto import tqdm
 
 from jaxnav import reward, sampler
 from jaxnav.config import PolicyConfig
+from jaxnav.fileio import atomic_write
 from jaxnav.grpo import GRPOConfig
 from jaxnav.runlog import DeadlineReached
 from jaxnav.update import groups_from_samples
@@ -217,16 +217,6 @@ def restore_tree(template, leaves):
     return jax.tree.unflatten(treedef, out)
 
 
-def _write_synced(path: Path, write) -> None:
-    """``write(file)`` to a temporary name, synced, then moved to ``path``."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def save_progress(directory, iteration: int, progress: Progress | None, buffer_state: dict,
                   stats: dict | None = None) -> None:
     """Atomically records a collection in progress (``progress``) or finished (``stats``) with the
@@ -237,10 +227,10 @@ def save_progress(directory, iteration: int, progress: Progress | None, buffer_s
     if progress is not None:
         name = f"state_{progress.t:08d}.npz"
         leaves = [jax.random.key_data(x) if _is_key(x) else x for x in jax.tree.leaves(progress.state)]
-        _write_synced(directory / name, lambda f: np.savez(f, *jax.device_get(leaves)))
+        atomic_write(directory / name, lambda f: np.savez(f, *jax.device_get(leaves)))
         record["progress"] = asdict(progress.with_state(name, progress.seconds)) | {
             "episode_ids": progress.episode_ids.tolist()}
-    _write_synced(directory / "progress.json", lambda f: f.write(json.dumps(record).encode()))
+    atomic_write(directory / "progress.json", lambda f: f.write(json.dumps(record).encode()))
     keep = record["progress"] and record["progress"]["state"]
     for old in directory.glob("state_*.npz"):
         if old.name != keep:

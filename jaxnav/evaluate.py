@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from jaxnav import agent, reward, sampler
 from jaxnav.collect import policy_observation, summarize
 from jaxnav.config import PolicyConfig
 from jaxnav.envs import env_scenes, load_scene
+from jaxnav.fileio import atomic_write_json, atomic_write_text
 from mjx_envs import task, wrappers
 from mjx_envs.scene import episodes as ep
 
@@ -263,7 +263,7 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
     for seed in seeds:
         records += run_episodes(params, policy_cfg, specs, cfg, seed, out_dir if cfg.pictures else None)
     summary = {**aggregate(records), "precision": cfg.precision}
-    (out_dir / "episodes.json").write_text(json.dumps(records, indent=1))
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-    (out_dir / "summary.md").write_text(markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))
+    atomic_write_json(out_dir / "episodes.json", records)
+    atomic_write_text(out_dir / "summary.md", markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))
+    atomic_write_json(out_dir / "summary.json", summary)  # last: its presence marks the evaluation done
     return summary

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 
 from jaxnav import evaluate, train
 from jaxnav.collect import summarize
+from jaxnav.fileio import atomic_write_json, atomic_write_text
 from jaxnav.runlog import Checkpoints
 
 SEEDS = (1234, 42, 10)
@@ -131,9 +131,7 @@ def _train(p: Protocol, job: Job, rdir: Path, results: Path, deadline: float | N
             ckpt.close()
         path = diverged_path(results, job.family, job.seed)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps({"error": str(e), "iterations_done": len(iterations), "has_best": has_best}, indent=1))
-        os.replace(tmp, path)
+        atomic_write_json(path, {"error": str(e), "iterations_done": len(iterations), "has_best": has_best})
         print(f"-- {job} diverged: {e}", flush=True)
 
 
@@ -249,6 +247,4 @@ def write_table(path, text: str) -> None:
         doc = head + block + rest.partition(TABLE_END)[2]
     else:
         doc = doc.rstrip("\n") + "\n\n" + block + "\n"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(doc)
-    os.replace(tmp, path)  # a kill mid-write leaves the old document
+    atomic_write_text(path, doc)  # a kill mid-write leaves the old document

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +40,7 @@ from jaxnav import diffusion, sampler
 from jaxnav.collect import policy_observation
 from jaxnav.config import PolicyConfig, policy_from_dict, to_dict
 from jaxnav.envs import env_scenes, load_scene
+from jaxnav.fileio import atomic_write, atomic_write_json
 from jaxnav.model.navdp import NavDP, init_params
 from jaxnav.runlog import Checkpoints, MetricsLog, plot_metrics
 from mjx_envs import expert, task, wrappers
@@ -52,10 +52,7 @@ PLOT_KEYS = ["loss", "eps_loss", "critic_loss", "grad_norm"]
 
 # -- data --------------------------------------------------------------------------------
 def _atomic_savez(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
 def scene_grids(specs) -> dict:
@@ -241,9 +238,7 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
                 "seconds": earlier_s + time.perf_counter() - t0}, (states, plans))
     info = {"samples": samples, "shards": shards, "restarts": restarts, **settings, "resumed_at_tick": first,
             "seconds": round(earlier_s + time.perf_counter() - t0, 1), "device": jax.devices()[0].device_kind}
-    tmp = out_dir / "collect.json.tmp"  # collect.json marks the collection finished: atomic
-    tmp.write_text(json.dumps(info, indent=1))
-    os.replace(tmp, out_dir / "collect.json")
+    atomic_write_json(out_dir / "collect.json", info)  # collect.json marks the collection finished
     (out_dir / "progress.npz").unlink(missing_ok=True)
     return info
 
@@ -507,10 +502,9 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
     earlier = log.read()
     elapsed0 = earlier[-1].get("elapsed_s", 0.0) if earlier else 0.0  # wall time of earlier calls
 
-    (run_dir / "run.json").write_text(json.dumps(
-        {"pretrain": to_dict(pcfg), "policy_config": to_dict(cfg), "data_dir": str(data_dir),
-         "samples": int(len(data["scene"])), "device": jax.devices()[0].device_kind, "jax": jax.__version__},
-        indent=1))
+    atomic_write_json(run_dir / "run.json", {
+        "pretrain": to_dict(pcfg), "policy_config": to_dict(cfg), "data_dir": str(data_dir),
+        "samples": int(len(data["scene"])), "device": jax.devices()[0].device_kind, "jax": jax.__version__})
     step = make_train_step(cfg, pcfg, grids)
     t0 = time.perf_counter()
     for i in tqdm(range(start, pcfg.steps), desc="pretrain", initial=start, total=pcfg.steps):
@@ -549,7 +543,7 @@ def export_policy(run_dir, out_dir, overwrite: bool = False) -> dict:
     step, tree, _ = restored
     save_converted(out_dir, cfg, jax.device_get(tree["params"]), overwrite=overwrite)
     facts = training_facts(run_dir, run, int(step))
-    (Path(out_dir) / "training.json").write_text(json.dumps(facts, indent=1))
+    atomic_write_json(Path(out_dir) / "training.json", facts)
     return {"step": int(step), "out": str(out_dir)}
 
 

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxnav.fileio import atomic_write, atomic_write_text
+
 
 class DeadlineReached(Exception):
     """Work stopped at its deadline; what it had done is saved, and a resume goes on from there."""
@@ -55,9 +57,7 @@ class MetricsLog:
     def truncate(self, keep) -> None:
         """Keep only the records for which ``keep(record)`` holds (used when resuming)."""
         kept = [r for r in self.read() if keep(r)]
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-        os.replace(tmp, self.path)
+        atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
 
     def close(self) -> None:
         if self._tb is not None:
@@ -94,10 +94,8 @@ def plot_metrics(records: list[dict], keys: list[str], out_png, x: str = "iterat
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(x)
     fig.tight_layout()
-    tmp = Path(out_png).with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    atomic_write(out_png, lambda f: fig.savefig(f, format="png", dpi=100))
     plt.close(fig)
-    os.replace(tmp, out_png)
 
 
 class CentredBest:

@@ -23,7 +23,6 @@ import functools
 import hashlib
 import json
 import math
-import os
 import shutil
 import time
 import zipfile
@@ -40,6 +39,7 @@ from jaxnav.buffer import GroupBuffer
 from jaxnav.collect import (Collector, CollectConfig, NonFiniteRewards, SnapshotMismatch, clear_progress,
                             load_progress, save_progress)
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
+from jaxnav.fileio import atomic_write_json
 from jaxnav.grpo import GRPOConfig
 from jaxnav.runlog import CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics
 from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
@@ -143,10 +143,9 @@ class Trainer:
         self.log = MetricsLog(self.run_dir)
         self.best_tree = jax.device_get(_trainable_tree(self.state))
         self.start, self.pending, self.deadline = 0, None, None
-        tmp = self.run_dir / "run.json.tmp"
-        tmp.write_text(json.dumps({"train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
-                                   "policy_source": policy_source, "policy_digest": policy_digest(params)}, indent=1))
-        os.replace(tmp, self.run_dir / "run.json")
+        atomic_write_json(self.run_dir / "run.json", {
+            "train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
+            "policy_source": policy_source, "policy_digest": policy_digest(params)})
 
     # -- resume ----------------------------------------------------------------------------
     def resume(self) -> bool:

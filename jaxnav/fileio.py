@@ -1,0 +1,44 @@
+"""Atomic file writes: a kill or a power cut mid-write leaves the old file or the new one, never a torn one.
+
+The content goes to ``PATH.tmp``, is flushed and fsynced, renamed onto ``PATH``, and the directory is
+fsynced so that the rename itself survives a crash. Readers that scan a directory skip or delete the
+``.tmp`` leftovers of a writer that died.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import BinaryIO, Callable
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
+    """Call ``write(file)`` on ``PATH.tmp`` (binary), then move it onto ``path`` durably."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path, text: str) -> None:
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def atomic_write_json(path, obj, indent: int | None = 1) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=indent))

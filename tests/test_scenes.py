@@ -3,11 +3,13 @@ import glob
 import pathlib
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
 from pxr import Gf, Usd, UsdGeom
 
+from mjx_envs import camera
 from mjx_envs.scene import episodes as ep
 from mjx_envs.scene.core import Parts, pad_scene, stack_scenes
 from mjx_envs.scene.families import FAMILIES, generate, make_scene
@@ -358,6 +360,84 @@ def test_usd_errors_and_warnings(tmp_path):
     with pytest.warns(UserWarning, match="Cone is not supported"):
         with pytest.raises(ValueError, match="no supported visible geometry"):
             load_usd(tmp_path / "cone.usda")
+
+
+def _down(scene, x, y):
+    """Depth of a ray cast straight down from 2 m at (x, y)."""
+    return float(camera.cast(scene, jnp.array([[x, y, 2.0]]), jnp.array([[0.0, 0.0, -1.0]]))[0][0])
+
+
+def test_usd_mesh_holes_and_concave_faces(tmp_path):
+    s = _stage(tmp_path / "faces.usda", up="Z", mpu=1.0)
+    m = UsdGeom.Mesh.Define(s, "/quads")  # two unit squares at 0.3 m, the second a hole
+    m.GetPointsAttr().Set([(0, 0, .3), (1, 0, .3), (1, 1, .3), (0, 1, .3), (2, 0, .3), (3, 0, .3), (3, 1, .3), (2, 1, .3)])
+    m.GetFaceVertexCountsAttr().Set([4, 4])
+    m.GetFaceVertexIndicesAttr().Set(list(range(8)))
+    m.GetHoleIndicesAttr().Set([1])
+    u = UsdGeom.Mesh.Define(s, "/u")  # a U-shaped octagon (area 5) with a notch over x in (1, 2), y > 1
+    u.GetPointsAttr().Set([(0, 2, .3), (3, 2, .3), (3, 4, .3), (2, 4, .3), (2, 3, .3), (1, 3, .3), (1, 4, .3), (0, 4, .3)])
+    u.GetFaceVertexCountsAttr().Set([8])
+    u.GetFaceVertexIndicesAttr().Set(list(range(8)))
+    s.Save()
+    scene = load_usd(tmp_path / "faces.usda")
+    tri = scene.tri[scene.tri_valid].astype(np.float64)
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1).sum() / 2
+    assert len(tri) == 2 + 6 and abs(area - (1 + 5)) < 1e-5
+    assert abs(_down(scene, 0.5, 0.5) - 1.7) < 1e-4  # the face
+    assert abs(_down(scene, 2.5, 0.5) - 2.0) < 1e-4  # the hole: the floor
+    assert abs(_down(scene, 1.5, 3.5) - 2.0) < 1e-4  # the notch: the floor
+    assert abs(_down(scene, 2.5, 3.5) - 1.7) < 1e-4  # an arm of the U
+
+
+def test_usd_point_instancer_draws_each_instance(tmp_path):
+    s = _stage(tmp_path / "pi.usda", up="Z", mpu=1.0)
+    pi = UsdGeom.PointInstancer.Define(s, "/PI")
+    UsdGeom.XformCommonAPI(pi.GetPrim()).SetTranslate(Gf.Vec3d(0, 0, 0.1))
+    cube = UsdGeom.Cube.Define(s, "/PI/protos/cube")
+    cube.GetSizeAttr().Set(1.0)
+    UsdGeom.XformCommonAPI(cube.GetPrim()).SetScale(Gf.Vec3f(1, 2, 1))  # the prototype root's own transform
+    pi.CreatePrototypesRel().SetTargets([cube.GetPath()])
+    pi.CreateProtoIndicesAttr().Set([0, 0, 0])
+    pi.CreatePositionsAttr().Set([(3, 0, .5), (0, 3, .5), (-3, 0, .5)])
+    pi.CreateOrientationsAttr().Set([Gf.Quath(1, 0, 0, 0), Gf.Quath(np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)),
+                                     Gf.Quath(1, 0, 0, 0)])
+    pi.InvisId(2, Usd.TimeCode.Default())
+    s.Save()
+    scene = load_usd(tmp_path / "pi.usda")
+    vis = scene.box_valid & scene.box_visible
+    order = np.argsort(scene.box_pos[vis, 0])[::-1]
+    np.testing.assert_allclose(scene.box_pos[vis][order], [(3, 0, .6), (0, 3, .6)], atol=1e-5)
+    # orientations are half-precision quaternions by the schema: a unit-scale error of 2e-4
+    np.testing.assert_allclose(scene.box_half[vis][order], [(.5, 1, .5), (.5, 1, .5)], atol=1e-3)
+    np.testing.assert_allclose(np.sin(scene.box_yaw[vis][order] - [0, np.pi / 2]), 0, atol=1e-3)
+    pi.CreateProtoIndicesAttr().Set([0, 0, 1])
+    s.Save()
+    with pytest.raises(ValueError, match="/PI: malformed"):
+        load_usd(tmp_path / "pi.usda")
+
+
+def test_usd_unresolved_reference_and_faceless_mesh(tmp_path):
+    s = _stage(tmp_path / "ref.usda", up="Z", mpu=1.0)
+    UsdGeom.Xform.Define(s, "/R").GetPrim().GetReferences().AddReference("./gone.usda")
+    UsdGeom.Cube.Define(s, "/C")
+    s.Save()
+    with pytest.raises(ValueError, match="ref.usda: cannot resolve .*gone.usda"):
+        load_usd(tmp_path / "ref.usda")
+    s = _stage(tmp_path / "faceless.usda", up="Z", mpu=1.0)
+    m = UsdGeom.Mesh.Define(s, "/M")
+    m.GetPointsAttr().Set([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
+    m.GetFaceVertexCountsAttr().Set([])
+    m.GetFaceVertexIndicesAttr().Set([])
+    UsdGeom.Cube.Define(s, "/C")
+    s.Save()
+    with pytest.warns(UserWarning, match="/M has no points or faces"):
+        assert load_usd(tmp_path / "faceless.usda").box_visible.sum() == 1
+
+
+def test_an_empty_mesh_file_is_named(tmp_path):
+    (tmp_path / "empty.obj").write_text("")
+    with pytest.raises(ValueError, match="empty.obj: .*no triangles read"):
+        load_mesh(tmp_path / "empty.obj")
 
 
 def test_collision_boxes_cover_visible_geometry_below_robot_height(tmp_path):

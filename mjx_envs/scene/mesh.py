@@ -154,7 +154,10 @@ def load_mesh(path, scale: float = 1.0, up: str = "z", cfg: ImportConfig = Impor
         if not np.all(np.isfinite(tri)):
             raise ValueError(f"mesh {path}: non-finite vertex coordinates")
         parts.mesh(y_up_to_z_up(tri) if up == "y" else tri, _face_rgb(mesh))
-    return assemble(parts, cfg)
+    try:
+        return assemble(parts, cfg)
+    except ValueError as e:
+        raise ValueError(f"mesh {path}: {e} (no triangles read: an empty, corrupt or unsupported file?)") from None
 
 
 def _face_rgb(mesh) -> np.ndarray:

@@ -9,13 +9,15 @@ transforms come from ``UsdGeom.XformCache``; lengths are scaled by the stage's
 prims of purpose ``guide`` or ``proxy`` are skipped with their subtrees (``render`` and
 ``default`` geometry is what a final render shows).
 
-Geometry: Mesh (polygons fan-triangulated), Cube, Cylinder, Sphere, Capsule. A Cube whose
-world transform keeps one axis vertical and the others horizontal and orthogonal becomes a
-box with yaw, such a Cylinder with a round cross-section an upright cylinder (both exact
+Geometry: Mesh (``holeIndices`` dropped; convex polygons fanned, concave ones ear-clipped in their
+plane), Cube, Cylinder, Sphere, Capsule; a PointInstancer draws its prototypes' subtrees once per
+(unmasked) instance and nowhere else. A Cube whose world transform keeps one axis vertical and
+the others horizontal and orthogonal becomes a box with yaw, such a Cylinder with a round cross-section an upright cylinder (both exact
 for the camera and the physics); every other primitive is tessellated (``segments``) into
 triangles, which the camera casts exactly and collision boxes stand for (``mesh`` module).
-Errors: an unreadable stage, non-finite points, sizes or transforms, and malformed meshes
-raise ``ValueError`` naming the prim; other geometry types (Cone, Plane, Points, curves,
+Errors: an unreadable stage, a reference, payload or sublayer that does not resolve, non-finite
+points, sizes or transforms, and malformed meshes or instancers raise ``ValueError`` naming the
+file or prim; other geometry types (Cone, Plane, Points, curves,
 NURBS) are skipped with a warning.
 """
 from __future__ import annotations
@@ -104,24 +106,73 @@ def _upright(m, tol: float = 1e-6):
     return int(np.argmax(vertical)), a, scale
 
 
+def _ear_clip(p: np.ndarray) -> list[tuple[int, int, int]]:
+    """Triangles (vertex indices) of a simple polygon ``p`` (n, 2), counter-clockwise, by ear clipping;
+    what is left of a degenerate (self-intersecting) polygon is fanned."""
+    idx, out = list(range(len(p))), []
+
+    def cross(a, b, c):
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    while len(idx) > 3:
+        for j in range(len(idx)):
+            a, b, c = idx[j - 1], idx[j], idx[(j + 1) % len(idx)]
+            if cross(p[a], p[b], p[c]) <= 0:
+                continue  # reflex or collinear corner
+            inside = [q for q in idx if q not in (a, b, c) and cross(p[a], p[b], p[q]) >= 0
+                      and cross(p[b], p[c], p[q]) >= 0 and cross(p[c], p[a], p[q]) >= 0]
+            if not inside:
+                out.append((a, b, c))
+                idx.pop(j)
+                break
+        else:
+            break
+    return out + [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
+
+
+def _polygon_triangles(points: np.ndarray) -> list[tuple[int, int, int]]:
+    """Triangles of one planar face (n, 3): a fan when it is convex, else ear clipping in its plane."""
+    n = len(points)
+    if n == 3:
+        return [(0, 1, 2)]
+    normal = np.cross(points, np.roll(points, -1, 0)).sum(0)  # Newell's normal, |n| = 2 area
+    if not np.linalg.norm(normal) > 0:
+        return [(0, k, k + 1) for k in range(1, n - 1)]
+    normal /= np.linalg.norm(normal)
+    u = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    flat = np.stack([points @ u, points @ np.cross(normal, u)], 1)  # counter-clockwise about the normal
+    e = np.roll(flat, -1, 0) - flat
+    turns = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
+    if np.all(turns >= 0):
+        return [(0, k, k + 1) for k in range(1, n - 1)]
+    return _ear_clip(flat)
+
+
 def _mesh(prim, m, parts, cfg):
     from pxr import UsdGeom
 
     mesh = UsdGeom.Mesh(prim)
     points, counts, index = (mesh.GetPointsAttr().Get(), mesh.GetFaceVertexCountsAttr().Get(),
                              mesh.GetFaceVertexIndicesAttr().Get())
-    if points is None or counts is None or index is None or len(points) == 0:
+    if points is None or counts is None or index is None or len(points) == 0 or len(counts) == 0:
         warnings.warn(f"USD mesh {prim.GetPath()} has no points or faces: skipped")
         return
     points = _finite(prim, "points", points)
     counts, index = np.asarray(counts, np.int64), np.asarray(index, np.int64)
-    if counts.sum() != len(index) or np.any(counts < 3) or index.min() < 0 or index.max() >= len(points):
-        raise ValueError(f"USD mesh {prim.GetPath()}: malformed faceVertexCounts / faceVertexIndices")
+    holes = np.asarray(mesh.GetHoleIndicesAttr().Get() or [], np.int64)
+    if (counts.sum() != len(index) or np.any(counts < 3) or index.min() < 0 or index.max() >= len(points)
+            or np.any((holes < 0) | (holes >= len(counts)))):
+        raise ValueError(f"USD mesh {prim.GetPath()}: malformed faceVertexCounts / faceVertexIndices / holeIndices")
+    keep = np.ones(len(counts), bool)
+    keep[holes] = False
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    fan = np.repeat(starts, counts - 2)
-    k = np.arange(len(fan)) - np.repeat(np.cumsum(counts - 2) - (counts - 2), counts - 2)
-    tri = points[np.stack([index[fan], index[fan + k + 1], index[fan + k + 2]], 1)]
-    parts.mesh(_apply(tri, m), _colour(prim))
+    tri = []
+    for face in np.flatnonzero(keep):
+        corners = index[starts[face]: starts[face] + counts[face]]
+        tri += [corners[list(t)] for t in _polygon_triangles(points[corners])]
+    if tri:
+        parts.mesh(_apply(points[np.array(tri)], m), _colour(prim))
 
 
 def _cube(prim, m, parts, cfg):
@@ -199,32 +250,78 @@ def _revolve(radius, half, rounded: bool, n: int) -> np.ndarray:
     return tri[area > 1e-12 * max(radius, half) ** 2]
 
 
+class _Walk:
+    """Draws the visible geometry under a prim into ``parts``; ``post`` maps a prim's world transform to
+    the one it is drawn with (the identity, or an instance of a PointInstancer's prototype)."""
+
+    def __init__(self, stage, frame, parts, cfg):
+        from pxr import Usd, UsdGeom
+
+        self.stage, self.frame, self.parts, self.cfg = stage, frame, parts, cfg
+        self.cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+
+    def world(self, prim) -> np.ndarray:
+        return _finite(prim, "transform", self.cache.GetLocalToWorldTransform(prim))
+
+    def draw(self, root, post: np.ndarray) -> None:
+        from pxr import Usd, UsdGeom
+
+        skip = {UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy}
+        it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+        for prim in it:
+            if not prim.IsA(UsdGeom.Imageable):
+                continue
+            img = UsdGeom.Imageable(prim)
+            if img.ComputeVisibility() == UsdGeom.Tokens.invisible or img.ComputePurpose() in skip:
+                it.PruneChildren()
+                continue
+            if prim.IsA(UsdGeom.PointInstancer):
+                self.instances(prim, post)
+                it.PruneChildren()  # prototypes are drawn only where instanced
+                continue
+            if not prim.IsA(UsdGeom.Gprim):
+                continue
+            handler = _HANDLERS.get(str(prim.GetTypeName()))
+            if handler is None:
+                warnings.warn(f"USD prim {prim.GetPath()} of type {prim.GetTypeName()} is not supported: skipped")
+                continue
+            handler(prim, self.world(prim) @ post @ self.frame, self.parts, self.cfg)
+
+    def instances(self, prim, post: np.ndarray) -> None:
+        """Each instance of a PointInstancer: its prototype's subtree, moved by the instance transform."""
+        from pxr import Usd, UsdGeom
+
+        inst, t = UsdGeom.PointInstancer(prim), Usd.TimeCode.Default()
+        protos = [self.stage.GetPrimAtPath(p) for p in inst.GetPrototypesRel().GetForwardedTargets()]
+        ids = np.asarray(inst.GetProtoIndicesAttr().Get(t) or [], np.int64)
+        xforms = np.asarray(inst.ComputeInstanceTransformsAtTime(
+            t, t, UsdGeom.PointInstancer.IncludeProtoXform, UsdGeom.PointInstancer.IgnoreMask), np.float64)
+        xforms = xforms.reshape(-1, 4, 4)
+        if len(xforms) != len(ids) or np.any((ids < 0) | (ids >= len(protos))) or not all(protos):
+            raise ValueError(f"USD PointInstancer {prim.GetPath()}: malformed prototypes, protoIndices or "
+                             f"instance attributes")
+        mask = np.asarray(inst.ComputeMaskAtTime(t) or np.ones(len(ids), bool), bool)
+        outer = self.world(prim) @ post
+        for k in np.flatnonzero(mask):
+            root = protos[ids[k]]  # instance transforms include the prototype root's own transform
+            self.draw(root, np.linalg.inv(self.world(root)) @ _finite(prim, "instance transform", xforms[k]) @ outer)
+
+
+def _check_dependencies(path) -> None:
+    from pxr import UsdUtils
+
+    _, _, unresolved = UsdUtils.ComputeAllDependencies(str(path))
+    if unresolved:
+        raise ValueError(f"USD stage {path}: cannot resolve {', '.join(map(str, unresolved))}")
+
+
 def load_usd(path, cfg: ImportConfig = ImportConfig(), meters_per_unit: float | None = None,
              up: str | None = None) -> Scene:
     """The stage at ``path`` as a scene (module doc): primitives, triangles and collision boxes."""
-    from pxr import Usd, UsdGeom
-
     stage = _open(path)
-    frame = _stage_frame(stage, meters_per_unit, up)
-    cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    _check_dependencies(path)
     parts = Parts()
-    skip = {UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy}
-    it = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
-    for prim in it:
-        if not prim.IsA(UsdGeom.Imageable):
-            continue
-        img = UsdGeom.Imageable(prim)
-        if img.ComputeVisibility() == UsdGeom.Tokens.invisible or img.ComputePurpose() in skip:
-            it.PruneChildren()
-            continue
-        if not prim.IsA(UsdGeom.Gprim):
-            continue
-        handler = _HANDLERS.get(str(prim.GetTypeName()))
-        if handler is None:
-            warnings.warn(f"USD prim {prim.GetPath()} of type {prim.GetTypeName()} is not supported: skipped")
-            continue
-        m = _finite(prim, "transform", cache.GetLocalToWorldTransform(prim)) @ frame
-        handler(prim, m, parts, cfg)
+    _Walk(stage, _stage_frame(stage, meters_per_unit, up), parts, cfg).draw(stage.GetPseudoRoot(), np.eye(4))
     try:
         return assemble(parts, cfg)
     except ValueError as e:

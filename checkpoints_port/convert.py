@@ -16,7 +16,7 @@ import numpy as np
 from jaxnav.config import PolicyConfig, policy_from_dict, to_dict
 from jaxnav.fileio import atomic_write
 
-from .mapping import check_state_dict, expected_torch_shapes, flax_to_torch, infer_config, torch_to_flax
+from .mapping import check_state_dict, check_values, expected_torch_shapes, flax_to_torch, infer_config, torch_to_flax
 from .torch_reader import CheckpointError, read_state_dict
 from .torch_writer import write_state_dict
 
@@ -94,6 +94,8 @@ def read_torch(ckpt_path, strict: bool = True, **infer_kw) -> tuple[PolicyConfig
     state_dict = read_state_dict(ckpt_path)
     cfg = infer_config(state_dict, **infer_kw)
     check_state_dict(state_dict, cfg, strict=strict)
+    if strict:
+        check_values(state_dict)
     params, extras = torch_to_flax(state_dict, cfg)
     return cfg, params, extras
 

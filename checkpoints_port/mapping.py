@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -307,6 +308,28 @@ def check_state_dict(state_dict: Mapping, cfg: PolicyConfig, strict: bool = True
     return mismatch
 
 
+def check_values(state_dict: Mapping[str, np.ndarray]) -> None:
+    """Raise CheckpointError naming every tensor that is not floating point or holds NaN / inf."""
+    bad = [f"{k} ({np.asarray(v).dtype})" for k, v in state_dict.items() if not np.issubdtype(
+        np.asarray(v).dtype, np.floating) and np.asarray(v).dtype.name != "bfloat16"]
+    if bad:
+        raise CheckpointError(f"tensors that are not floating point: {', '.join(bad)}")
+    nonfinite = [k for k, v in state_dict.items() if not np.all(np.isfinite(np.asarray(v, np.float32)))]
+    if nonfinite:
+        raise CheckpointError(f"tensors holding NaN or inf: {', '.join(nonfinite)}")
+
+
+def _vote(shapes: Mapping, what: str, pattern: str, axis: int, *more) -> int:
+    """The size most keys matching ``pattern`` (and each further ``pattern, axis`` pair) have along
+    ``axis``: one damaged tensor cannot set the config, so the strict check names it instead of every
+    healthy one."""
+    rules = [(re.compile(pattern), axis)] + [(re.compile(p), a) for p, a in zip(more[::2], more[1::2])]
+    votes = Counter(s[a] for k, s in shapes.items() for r, a in rules if r.fullmatch(k) and len(s) > a)
+    if not votes:
+        raise CheckpointError(f"cannot infer {what}: no key like {pattern!r} with at least {axis + 1} dims")
+    return votes.most_common(1)[0][0]
+
+
 def _depth(shapes: Mapping, prefix: str) -> int:
     """1 + the largest N among keys ``prefix.N.*`` (0 if none)."""
     regex = re.compile(rf"^{re.escape(prefix)}\.(\d+)\.")
@@ -356,44 +379,47 @@ def infer_config(
     """
     shapes = shapes_of(state_dict)
 
-    def get(key: str) -> tuple:
+    def get(key: str, rank: int) -> tuple:
         if key not in shapes:
             raise CheckpointError(f"cannot infer config: missing {key}")
+        if len(shapes[key]) != rank:
+            raise CheckpointError(f"cannot infer config: {key} has shape {shapes[key]}, expected {rank} dims")
         return shapes[key]
 
-    rgb = "rgbd_encoder.rgb_model"
-    grid = math.isqrt(get(f"{rgb}.pos_embed")[1] - 1)
+    vits, n = r"rgbd_encoder\.(rgb|depth)_model", r"\.\d+\."
+    pos_rows = _vote(shapes, "the ViT position grid", rf"{vits}\.pos_embed", 1)
     vit = ViTConfig(
-        patch=get(f"{rgb}.patch_embed.proj.weight")[2],
-        width=get(f"{rgb}.patch_embed.proj.weight")[0],
-        depth=_depth(shapes, f"{rgb}.blocks"),
+        patch=_vote(shapes, "the ViT patch", rf"{vits}\.patch_embed\.proj\.weight", 2),
+        width=_vote(shapes, "the ViT width",
+                    rf"{vits}\.(patch_embed\.proj\.bias|norm\.weight|blocks{n}norm[12]\.weight)", 0),
+        depth=_depth(shapes, "rgbd_encoder.rgb_model.blocks"),
         heads=vit_heads,
-        mlp=get(f"{rgb}.blocks.0.mlp.fc1.weight")[0],
-        pos_grid=grid,
+        mlp=_vote(shapes, "the ViT MLP width", rf"{vits}\.blocks{n}mlp\.fc1\.(weight|bias)", 0),
+        pos_grid=math.isqrt(max(pos_rows - 1, 0)),
     )
-    if vit.pos_tokens != get(f"{rgb}.pos_embed")[1]:
-        raise CheckpointError(f"{rgb}.pos_embed rows {get(f'{rgb}.pos_embed')[1]} are not 1 + a square grid")
+    if vit.pos_tokens != pos_rows:
+        raise CheckpointError(f"rgbd_encoder.rgb_model.pos_embed rows {pos_rows} are not 1 + a square grid")
     memory, qpf, size = _memory_layout(
-        get("rgbd_encoder.former_pe.position_embedding.weight")[0],
-        get("rgbd_encoder.former_query.position_embedding.weight")[0],
+        get("rgbd_encoder.former_pe.position_embedding.weight", 2)[0],
+        get("rgbd_encoder.former_query.position_embedding.weight", 2)[0],
         vit.patch, image_size, queries_per_frame,
     )
     try:
         return PolicyConfig(
             image_size=size,
             memory_size=memory,
-            predict_size=get("out_pos_embed.position_embedding.weight")[0],
-            token_dim=get("layernorm.weight")[0],
+            predict_size=get("out_pos_embed.position_embedding.weight", 2)[0],
+            token_dim=_vote(shapes, "token_dim", rf"(layernorm|decoder\.layers{n}norm[123])\.weight", 0),
             heads=heads,
             decoder_depth=_depth(shapes, "decoder.layers"),
-            decoder_ff=get("decoder.layers.0.linear1.weight")[0],
+            decoder_ff=_vote(shapes, "decoder_ff", rf"decoder\.layers{n}linear1\.(weight|bias)", 0),
             former_depth=_depth(shapes, "rgbd_encoder.former_net.layers"),
-            former_ff=get("rgbd_encoder.former_net.layers.0.linear1.weight")[0],
+            former_ff=_vote(shapes, "former_ff", rf"rgbd_encoder\.former_net\.layers{n}linear1\.(weight|bias)", 0),
             queries_per_frame=qpf,
             vit=vit,
             pixel_goal=any(k.startswith("pixel_encoder.") for k in shapes),
             image_goal=any(k.startswith("image_encoder.") for k in shapes),
-            action_dim=get("action_head.weight")[0],
+            action_dim=_vote(shapes, "action_dim", r"action_head\.(weight|bias)", 0, r"input_embed\.weight", 1),
         )
     except ValueError as e:
         hint = " (heads are not stored in checkpoints: pass heads / vit_heads)" if "heads" in str(e) else ""

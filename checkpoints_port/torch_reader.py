@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections
 import io
+import math
 import pickle
 import zipfile
 from collections.abc import Mapping
@@ -78,9 +79,14 @@ class _Tensor(NamedTuple):
     dtype: type | None
 
 
+_KNOWN_DTYPES = {*_STORAGE_DTYPES.values(), *_TORCH_DTYPES.values()}
+
+
 def _tensor_ref(storage, offset, size, stride, dtype) -> _Tensor:
     if not isinstance(storage, _Storage):
         raise CheckpointError(f"refused: tensor rebuilt from a {type(storage).__name__}, not a storage")
+    if dtype is not None and dtype not in _KNOWN_DTYPES:
+        raise CheckpointError(f"refused: tensor of dtype {dtype!r}")
     return _Tensor(storage, int(offset), tuple(map(int, size)), tuple(map(int, stride)), dtype)
 
 
@@ -167,6 +173,9 @@ def _materialise(t: _Tensor, raw: bytes, big_endian: bool) -> np.ndarray:
     extent = t.offset + sum((n - 1) * s for n, s in zip(t.size, t.stride)) + 1
     if len(raw) % itemsize or t.offset < 0 or min(t.stride, default=0) < 0 or extent * itemsize > len(raw):
         raise CheckpointError(f"storage {t.storage.key} does not hold a tensor of shape {t.size}")
+    if math.prod(t.size) * itemsize > len(raw):  # overlapping strides (an expanded view): never a weight
+        raise CheckpointError(f"storage {t.storage.key}: a tensor of shape {t.size} with strides {t.stride} "
+                              f"overlaps itself ({len(raw)} bytes stored)")
     flat = np.frombuffer(raw, dtype=t.dtype)
     view = np.lib.stride_tricks.as_strided(
         flat[t.offset :], shape=t.size, strides=[s * itemsize for s in t.stride], writeable=False
@@ -217,6 +226,8 @@ def _open_zip(path: Path) -> zipfile.ZipFile:
         return zipfile.ZipFile(path)
     except OSError as e:
         raise CheckpointError(f"cannot read {path}: {e.strerror or e}") from None
+    except (ValueError, RuntimeError, NotImplementedError, UnicodeDecodeError) as e:  # mangled zip metadata
+        raise CheckpointError(f"{path}: corrupt zip archive ({type(e).__name__}: {e})") from None
     except zipfile.BadZipFile:
         if head.startswith(_LEGACY_MAGIC):
             raise CheckpointError(
@@ -241,8 +252,8 @@ def _read_record(zf: zipfile.ZipFile, name: str, path: Path) -> bytes:
         return zf.read(name)
     except KeyError:
         raise CheckpointError(f"{path}: missing record {name}") from None
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
-        raise CheckpointError(f"{path}: corrupt record {name}: {e}") from None
+    except Exception as e:  # BadZipFile, zlib.error, encrypted or unsupported compression, ...
+        raise CheckpointError(f"{path}: corrupt record {name}: {type(e).__name__}: {e}") from None
 
 
 def read_state_dict(path, key: str | None = None) -> dict[str, np.ndarray]:
@@ -257,7 +268,7 @@ def read_state_dict(path, key: str | None = None) -> dict[str, np.ndarray]:
         prefix = _archive_prefix(zf, path)
         sd = _select_state_dict(_unpickle(_read_record(zf, prefix + "data.pkl", path)), key)
         names = set(zf.namelist())
-        big_endian = prefix + "byteorder" in names and zf.read(prefix + "byteorder").strip() == b"big"
+        big_endian = prefix + "byteorder" in names and _read_record(zf, prefix + "byteorder", path).strip() == b"big"
         raws: dict[str, bytes] = {}
         out = {}
         for name, k in _strip_module(sd).items():

@@ -227,7 +227,7 @@ def stop_rule(trajectories, critic, best, threshold: float, top_k: int = 2):
     channel is kept. The tracker then turns toward a point 1 m to that side.
     """
     chosen = jnp.take_along_axis(trajectories, best[:, None, None, None], axis=1)[:, 0]
-    top = jax.lax.top_k(critic, top_k)[1]
+    top = jax.lax.top_k(critic, min(top_k, critic.shape[-1]))[1]  # NavDP's [:, 0:2] slice with fewer samples
     side = jnp.sign(jnp.mean(jnp.take_along_axis(trajectories[..., 1], top[:, :, None], axis=1)))
     stopped = chosen.at[..., 0].set(0.0).at[..., 1].set(side)
     return jnp.where(jnp.max(critic) < threshold, stopped, chosen)

@@ -129,6 +129,12 @@ def test_stop_rule_both_branches():
     np.testing.assert_array_equal(stop_rule(traj, critic, best, 0.0, top_k=1)[..., 1], 1.0)
 
 
+def test_stop_rule_with_one_candidate():
+    traj = jnp.ones((2, 1, 4, 3)).at[1, ..., 1].set(-1.0)
+    stopped = agent.stop_rule(traj, jnp.full((2, 1), -5.0), jnp.zeros(2, jnp.int32), -3.0)
+    np.testing.assert_array_equal(stopped[..., 1], 0.0)  # the mean y over both envs' only candidates
+
+
 def test_stop_rule_per_env_ignores_the_other_envs():
     traj = jnp.zeros((2, 4, 24, 3)).at[..., 0].set(1.0)
     traj = traj.at[0, :, :, 1].set(0.5).at[1, :, :, 1].set(-0.1)

@@ -1,6 +1,8 @@
 """Tests of checkpoints_port: torch-free reading/writing, the key table, inference, conversion, CLI."""
 from __future__ import annotations
 
+import collections
+import io
 import json
 import math
 import os
@@ -235,6 +237,60 @@ def test_unreadable_files(tmp_path, tiny_ckpt):
         assert "\n" not in str(err.value)
 
 
+def test_corrupt_archives_raise_checkpoint_errors_only(tmp_path):
+    """Truncations and single-byte flips anywhere in a checkpoint, stored and deflated."""
+    torch.save({"a.weight": torch.randn(4, 3), "b": torch.randn(5).half()}, tmp_path / "f.ckpt")
+    with zipfile.ZipFile(tmp_path / "f.ckpt") as src, \
+            zipfile.ZipFile(tmp_path / "d.ckpt", "w", zipfile.ZIP_DEFLATED) as dst:
+        for n in src.namelist():
+            dst.writestr(n, src.read(n))
+    rng = np.random.default_rng(0)
+    for name in ("f.ckpt", "d.ckpt"):
+        data = (tmp_path / name).read_bytes()
+        variants = [data[:n] for n in range(0, len(data), 11)]
+        for pos, byte in zip(rng.integers(len(data), size=1000), rng.integers(256, size=1000)):
+            variants.append(data[:pos] + bytes([byte]) + data[pos + 1:])
+        for buf in variants:
+            (tmp_path / "x.ckpt").write_bytes(buf)
+            try:
+                read_state_dict(tmp_path / "x.ckpt")
+            except CheckpointError:
+                pass
+
+
+class _StorageRef:
+    pass
+
+
+class _TensorV3:
+    def __init__(self, dtype, size, stride):
+        self.args = (_StorageRef(), 0, size, stride, False, collections.OrderedDict(), dtype)
+
+    def __reduce__(self):
+        return torch._utils._rebuild_tensor_v3, self.args
+
+
+class _TorchPickler(pickle.Pickler):
+    def persistent_id(self, obj):
+        return ("storage", torch.UntypedStorage, "0", "cpu", 8) if isinstance(obj, _StorageRef) else None
+
+
+@pytest.mark.parametrize("dtype, size, stride, msg", [
+    (torch.device, (2,), (1,), "refused: tensor of dtype"), (set, (2,), (1,), "refused: tensor of dtype"),
+    (torch.float32, (1 << 14, 1 << 14), (0, 0), "overlaps itself")])
+def test_crafted_tensor_records_are_refused(tmp_path, dtype, size, stride, msg):
+    buf = io.BytesIO()
+    _TorchPickler(buf, protocol=2).dump({"w": _TensorV3(dtype, size, stride)})
+    _torch_like_zip(tmp_path / "c.ckpt", buf.getvalue())
+    with zipfile.ZipFile(tmp_path / "c.ckpt", "a") as zf:
+        zf.writestr("archive/data/0", bytes(8))
+    with pytest.raises(CheckpointError, match=msg):
+        read_state_dict(tmp_path / "c.ckpt")
+    torch.save({"w": torch.ones(1).expand(1000)}, tmp_path / "e.ckpt")  # torch's own expanded view
+    with pytest.raises(CheckpointError, match="overlaps itself"):
+        read_state_dict(tmp_path / "e.ckpt")
+
+
 def test_missing_storage_record(tmp_path):
     torch.save({"w": torch.ones(2)}, tmp_path / "s.ckpt")
     with zipfile.ZipFile(tmp_path / "s.ckpt") as src, zipfile.ZipFile(tmp_path / "cut.ckpt", "w") as dst:
@@ -312,11 +368,41 @@ def test_infer_config():
         infer_config(shapes, image_size=42, heads=4, vit_heads=2)
     with pytest.raises(CheckpointError, match="pass heads / vit_heads"):
         infer_config(shapes, image_size=28)
-    with pytest.raises(CheckpointError, match="missing layernorm.weight"):
-        infer_config({k: s for k, s in shapes.items() if k != "layernorm.weight"}, **TINY_KW)
+    with pytest.raises(CheckpointError, match="missing out_pos_embed.position_embedding.weight"):
+        infer_config({k: s for k, s in shapes.items() if k != "out_pos_embed.position_embedding.weight"}, **TINY_KW)
+    with pytest.raises(CheckpointError, match=r"out_pos_embed.position_embedding.weight has shape \(\), expected 2"):
+        infer_config(shapes | {"out_pos_embed.position_embedding.weight": ()}, **TINY_KW)
+
+
+@pytest.mark.parametrize("key, shape", [
+    ("decoder.layers.0.linear1.weight", (7, 16)), ("layernorm.weight", (33,)),
+    ("rgbd_encoder.rgb_model.blocks.0.mlp.fc1.weight", (5, 8)), ("rgbd_encoder.rgb_model.pos_embed", (10,)),
+    ("rgbd_encoder.rgb_model.patch_embed.proj.weight", (8, 3)), ("action_head.weight", (4,))])
+def test_one_damaged_tensor_is_the_one_named(key, shape):
+    """Each size is voted on by every key that carries it, so the damaged key is named, not the healthy ones."""
+    shapes = expected_torch_shapes(tiny()) | {key: shape}
+    assert infer_config(shapes, **TINY_KW) == tiny()
+    with pytest.raises(CheckpointError, match=rf"1 mis-shaped: {key} ") as err:
+        check_state_dict(shapes, tiny())
+    assert "missing" not in str(err.value) and "unexpected" not in str(err.value)
 
 
 # ---- conversion -------------------------------------------------------------------------
+
+
+def test_non_finite_and_integer_weights_are_named(tmp_path, tiny_sd):
+    bad = dict(tiny_sd)
+    bad["decoder.layers.1.linear1.weight"] = bad["decoder.layers.1.linear1.weight"].copy()
+    bad["decoder.layers.1.linear1.weight"][0, 0] = np.nan
+    bad["critic_head.bias"] = np.full(1, np.inf, np.float32)
+    torch.save(to_torch(bad), tmp_path / "nan.ckpt")
+    with pytest.raises(CheckpointError, match="NaN or inf: decoder.layers.1.linear1.weight, critic_head.bias$"):
+        load_policy(tmp_path / "nan.ckpt", **TINY_KW)
+    ints = dict(tiny_sd, **{"input_embed.bias": np.zeros(tiny_sd["input_embed.bias"].shape, np.int64)})
+    torch.save(to_torch(ints), tmp_path / "int.ckpt")
+    with pytest.raises(CheckpointError, match=r"not floating point: input_embed.bias \(int64\)"):
+        load_policy(tmp_path / "int.ckpt", **TINY_KW)
+    load_policy(tmp_path / "nan.ckpt", strict=False, **TINY_KW)  # non-strict reads what is there
 
 
 def test_convert_export_round_trip(tmp_path, tiny_sd, tiny_ckpt):

@@ -34,13 +34,17 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--num-envs", type=int)
     ap.add_argument("--freeze", choices=["FT2", "FT5", "FT-All"])
     ap.add_argument("--seed", type=int)
+    ap.add_argument("--old-logp", choices=["stored", "recomputed"],
+                    help="the ratio's denominator: the sampler's stored log-likelihood (default) or "
+                         "recomputed by the update under the collecting parameters")
     return ap.parse_args(argv)
 
 
 def config_from(args) -> train.TrainConfig:
     overrides = {k: v for k, v in {
         "iterations": args.iterations, "seed": args.seed, "collect__episodes": args.episodes,
-        "collect__num_envs": args.num_envs, "grpo__freeze": args.freeze}.items() if v is not None}
+        "collect__num_envs": args.num_envs, "grpo__freeze": args.freeze,
+        "grpo__old_logp": args.old_logp}.items() if v is not None}
     return train.replace_nested(train.TRAIN_PRESETS[args.preset](), **overrides)
 
 

@@ -12,6 +12,9 @@ import jax
 import jax.numpy as jnp
 
 
+OLD_LOGP = ("stored", "recomputed")
+
+
 @dataclass(frozen=True)
 class GRPOConfig:
     """GRPO objective, optimiser and update schedule (defaults: ours, not the paper's,
@@ -22,6 +25,12 @@ class GRPOConfig:
     normalize_advantages: bool = True
     clip: bool = True
     kl_beta: float = 0.0  # weight of the KL penalty to a frozen reference policy
+    # the ratio's denominator: "stored", the sampler's own log-likelihood from the collection (the
+    # first ratio is 1 only as far as sampling and update compute alike: keep their precisions
+    # equal, never bf16 sampling); "recomputed", recomputed in the update under the collection's
+    # parameters by the update's own program (1 at the first step up to float32 rounding of the
+    # summed log-likelihoods, whatever the sampling precision; one more forward pass per micro-batch)
+    old_logp: str = "stored"
     k_prime: int = 7  # last reverse steps whose log-likelihood enters the ratio
     std_floor: float = 0.1  # floor on each reverse step's std in the chain likelihood
     lr: float = 1e-5
@@ -37,6 +46,8 @@ class GRPOConfig:
             raise ValueError(f"std_floor must be > 0 (the deterministic t = 0 step is in every ratio), got {self.std_floor}")
         if self.k_prime < 1:
             raise ValueError(f"k_prime must be >= 1, got {self.k_prime}")
+        if self.old_logp not in OLD_LOGP:
+            raise ValueError(f"old_logp must be one of {OLD_LOGP}, got {self.old_logp!r}")
 
 
 def zero_spread(rewards: jax.Array) -> jax.Array:

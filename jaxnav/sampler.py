@@ -117,6 +117,11 @@ def _per_candidate(fn, x, *shared):
     return jax.vmap(lambda xg: fn(xg, *shared), in_axes=1, out_axes=1)(x)
 
 
+def _check_std_floor(std_floor: float) -> None:
+    if not std_floor > 0:  # the t = 0 step's std is 1e-10: its log-likelihood would only be rounding
+        raise ValueError(f"std_floor must be > 0 (the t = 0 step is deterministic), got {std_floor}")
+
+
 def denoise(params, cfg: PolicyConfig, memory, goal_embed, noise: Noise, precision: str = "float32",
             std_floor: float = 0.1, unroll: int = 1):
     """Run the reverse chain for every candidate -> (final actions [B, G, T, A], Chain, static kv).
@@ -125,6 +130,7 @@ def denoise(params, cfg: PolicyConfig, memory, goal_embed, noise: Noise, precisi
     scored under a Gaussian whose std is floored at ``std_floor``. ``unroll`` reverse steps
     go into each iteration of the compiled loop (``lax.scan``'s; K = one loop-free program).
     """
+    _check_std_floor(std_floor)
     model, sched = _model(cfg, precision), diffusion.make_schedule(cfg.diffusion_steps)
     static = _apply(model, params, NavDP.static_cond_kv, goal_embed, memory)
 
@@ -193,6 +199,7 @@ def chain_log_prob(params, cfg: PolicyConfig, memory, goal_embed, chain_x, k_pri
     k = cfg.diffusion_steps
     if not 1 <= k_prime <= k:
         raise ValueError(f"k_prime must be in [1, {k}], got {k_prime}")
+    _check_std_floor(std_floor)
     model, sched = _model(cfg, precision), diffusion.make_schedule(k)
     with precision_scope(precision):
         static = _apply(model, params, NavDP.static_cond_kv, goal_embed, memory)

@@ -245,6 +245,8 @@ class Trainer:
         total = self.buffer.num_minibatches(cfg.grpo.minibatch_groups) * cfg.grpo.epochs
         batches = self.buffer.sample_minibatches(keys["update"], cfg.grpo.minibatch_groups, cfg.grpo.epochs)
         best, t0 = CentredBest(cfg.best_window), time.perf_counter()
+        if self.state.behaviour is not None:  # the params that collected this buffer
+            self.state = self.state.replace(behaviour=jax.tree.map(jnp.copy, self.state.trainable))
         start_score = self._score(eval_groups, keys["score"])
         best.add(start_score, jax.device_get(_trainable_tree(self.state)))
         history = []

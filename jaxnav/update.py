@@ -61,6 +61,7 @@ class TrainState:
     opt_state: optax.OptState  # of the trainable subtree only
     step: jax.Array  # optimiser steps taken
     reference: dict | None = None  # trainable subtree of the KL reference (kl_beta > 0)
+    behaviour: dict | None = None  # trainable subtree that collected the batch (old_logp "recomputed")
 
     @property
     def params(self) -> dict:
@@ -78,7 +79,8 @@ def create_train_state(params, cfg: GRPOConfig, preset: str | int | None = None,
     trainable, frozen = freeze.partition(params, freeze.trainable_mask(params, cfg.freeze if preset is None else preset))
     state = TrainState(trainable=trainable, frozen=frozen, opt_state=freeze.make_optimizer(cfg).init(trainable),
                        step=jnp.zeros((), jnp.int32),
-                       reference=jax.tree.map(jnp.copy, trainable) if cfg.kl_beta > 0 else None)
+                       reference=jax.tree.map(jnp.copy, trainable) if cfg.kl_beta > 0 else None,
+                       behaviour=jax.tree.map(jnp.copy, trainable) if cfg.old_logp == "recomputed" else None)
     return replicate(state, data_mesh() if mesh is None else mesh)
 
 
@@ -184,10 +186,16 @@ def make_update(policy_cfg: PolicyConfig, grpo_cfg: GRPOConfig, update_cfg: Upda
             return None
         return jax.lax.stop_gradient(log_probs(state.reference, state.frozen, b))
 
+    def old_log_probs(state, b):
+        if state.behaviour is None:
+            return b["logp_old"]
+        return jax.lax.stop_gradient(log_probs(state.behaviour, state.frozen, b))
+
     def micro_loss(trainable, state, b):
-        logp_new, logp_ref = log_probs(trainable, state.frozen, b), reference_log_probs(state, b)
-        loss, _ = grpo_loss(logp_new, b["logp_old"], advantages(b["rewards"]), grpo_cfg, logp_ref)
-        return loss, (logp_new, logp_ref)
+        logp_new, logp_old = log_probs(trainable, state.frozen, b), old_log_probs(state, b)
+        logp_ref = reference_log_probs(state, b)
+        loss, _ = grpo_loss(logp_new, logp_old, advantages(b["rewards"]), grpo_cfg, logp_ref)
+        return loss, (logp_new, logp_old, logp_ref)
 
     def minibatch_grads(state, b):
         """Mean gradient over the micro-batches of one minibatch, and its log-likelihoods."""
@@ -203,8 +211,8 @@ def make_update(policy_cfg: PolicyConfig, grpo_cfg: GRPOConfig, update_cfg: Upda
 
     def minibatch_step(state, xs):
         b, step_it = xs
-        grads, (logp_new, logp_ref) = minibatch_grads(state, b)
-        _, metrics = grpo_loss(logp_new, b["logp_old"], advantages(b["rewards"]), grpo_cfg, logp_ref)
+        grads, (logp_new, logp_old, logp_ref) = minibatch_grads(state, b)
+        _, metrics = grpo_loss(logp_new, logp_old, advantages(b["rewards"]), grpo_cfg, logp_ref)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
         stepped = state.replace(trainable=optax.apply_updates(state.trainable, updates), opt_state=opt_state,
                                 step=state.step + 1)

@@ -5,7 +5,9 @@ As NavDP's benchmark controller: horizon 15 at 0.1 s, cost sum_k |x_k - ref_k|_Q
 [-0.5, 0.5] rad/s. Where NavDP calls IPOPT, this solves the problem with a fixed number
 of Gauss-Newton iterations, each a box-constrained QP solved by projected Newton steps
 (Bertsekas) with a small fixed line search, warm started from the previous solution
-(plus two turning starts, see ``solve``).
+(plus two turning starts, see ``solve``). A reference whose far end lies behind the base (more
+than ``turn_in_place_deg`` off its heading) is out of the horizon's reach: the base turns on the
+spot toward it first.
 
 The reference is the planned path (NavDP trajectory: cumulative (x, y) waypoints in the
 robot frame at replan time, stored in the world frame) resampled by arc length from the
@@ -34,6 +36,10 @@ class MPCConfig:
     gn_iters: int = 3
     qp_iters: int = 4
     unroll: bool = False  # unroll the Gauss-Newton and QP loops (no device loops: fewer syncs on a GPU)
+    # turn on the spot while the reference's far end lies more than this many degrees off the heading
+    # (None: never); the horizon turns at most w_max * horizon * dt (0.75 rad), so behind that the
+    # position cost has no descent and the solution would be to stand still
+    turn_in_place_deg: float | None = 100.0
 
     @property
     def lower(self) -> jax.Array:
@@ -132,5 +138,14 @@ def trajectory_to_path(traj: jax.Array, pose: jax.Array) -> jax.Array:
 
 
 def control(cfg: MPCConfig, path: jax.Array, pose: jax.Array, u_prev: jax.Array) -> jax.Array:
-    """Controls (N, 2) tracking ``path`` from ``pose``, warm started from ``u_prev`` (N, 2)."""
-    return solve(cfg, pose, path_reference(path, pose[:2], cfg), shift(u_prev))
+    """Controls (N, 2) tracking ``path`` from ``pose``, warm started from ``u_prev`` (N, 2); a turn on
+    the spot toward the reference's far end while it lies behind (``turn_in_place_deg``)."""
+    ref = path_reference(path, pose[:2], cfg)
+    u = solve(cfg, pose, ref, shift(u_prev))
+    if cfg.turn_in_place_deg is None:
+        return u
+    d = ref[-1, :2] - pose[:2]
+    bearing = jnp.angle(jnp.exp(1j * (jnp.arctan2(d[1], d[0]) - pose[2])))
+    behind = (jnp.abs(bearing) > jnp.radians(cfg.turn_in_place_deg)) & (jnp.linalg.norm(d) > 1e-3)
+    turn = jnp.broadcast_to(jnp.stack([jnp.zeros(()), jnp.where(bearing < 0, -cfg.w_max, cfg.w_max)]), u.shape)
+    return jnp.where(behind, turn, u)

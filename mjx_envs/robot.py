@@ -111,7 +111,9 @@ class Physics:
         adr = gid("box_0") if nb else gid("cyl_0")
         names = [f"box_{i}" for i in range(nb)] + [f"cyl_{i}" for i in range(nc)]
         assert [gid(n) for n in names] == list(range(adr, adr + nb + nc)), "obstacle geoms not contiguous"
-        substeps = max(1, round(period / spec.timestep))
+        substeps = round(period / spec.timestep)
+        if substeps < 1 or abs(period / spec.timestep - substeps) > 1e-6:
+            raise ValueError(f"control period {period} s is not a multiple of the physics timestep {spec.timestep} s")
         return cls(mjx.put_model(m, impl="jax"), spec, substeps, adr, gid("robot_collider"))
 
     def model_for(self, scene) -> mjx.Model:

@@ -56,6 +56,10 @@ class PointGoalConfig:
             raise ValueError(f"control_dt ({self.control_dt}) must equal mpc.dt ({self.mpc.dt})")
         if abs(self.tick / self.control_dt - round(self.tick / self.control_dt)) > 1e-6 or self.tick < self.control_dt:
             raise ValueError(f"tick ({self.tick}) must be a multiple of control_dt ({self.control_dt})")
+        steps = self.control_dt / self.robot.timestep
+        if abs(steps - round(steps)) > 1e-6 or steps < 0.5:  # else physics time drifts from the MPC's
+            raise ValueError(f"control_dt ({self.control_dt}) must be a multiple of robot.timestep "
+                             f"({self.robot.timestep})")
 
     @property
     def controls_per_tick(self) -> int:
@@ -128,7 +132,8 @@ def metrics(state: EnvState, tick: float) -> dict[str, jax.Array]:
     """Per-episode metrics (meaningful once ``done``; batched or not): SR, SPL, collisions, path length, time."""
     success = state.success.astype(jnp.float32)
     geo = state.episode.geodesic
-    spl = success * geo / jnp.maximum(jnp.maximum(state.path_length, geo), 1e-6)
+    # 0 for a failure even where the geodesic is unknown (NaN); NaN only for a success without one
+    spl = jnp.where(state.success, geo / jnp.maximum(jnp.maximum(state.path_length, geo), 1e-6), 0.0)
     return {"success": success, "spl": spl, "collisions": state.collisions.astype(jnp.float32),
             "path_length": state.path_length, "time": (state.steps * tick).astype(jnp.float32),  # not weak-typed
             "distance": jnp.linalg.norm(state.pose[..., :2] - state.episode.goal, axis=-1)}

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 
 from mjx_envs import mpc
 from mjx_envs.mjcf import scene_xml
@@ -133,6 +134,17 @@ def test_unrolled_mpc_solves_the_same():
     rolled = mpc.control(cfg, path, pose, u0)
     unrolled = mpc.control(dataclasses.replace(cfg, unroll=True), path, pose, u0)
     np.testing.assert_allclose(unrolled, rolled, atol=1e-5)
+
+
+@pytest.mark.parametrize("angle", [150.0, 180.0, -135.0])
+def test_mpc_turns_round_to_a_path_behind(angle):
+    """A path pointing behind the base: it turns on the spot, then drives along it."""
+    a = np.radians(angle)
+    traj = np.zeros((24, 3), np.float32)
+    traj[:, :2] = np.linspace(0, 2, 25)[1:, None] * [np.cos(a), np.sin(a)]
+    x = np.asarray(track(traj, jnp.zeros(3), 140)[0])
+    assert np.abs(x[20, :2]).max() < 0.05  # turning on the spot
+    np.testing.assert_allclose(x[-1, :2], traj[-1, :2], atol=0.15)
 
 
 def test_mpc_turns_toward_side_point():

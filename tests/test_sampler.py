@@ -86,6 +86,8 @@ def test_log_prob_reproduces_sampling_time_values(setup):
 def test_log_prob_last_step_is_the_floored_deterministic_step(setup):
     params, _, _, out = setup
     lp = sampler.chain_log_prob(params, CFG, out.memory, out.goal_embed, out.chain.x, k_prime=1, std_floor=0.1)
+    with pytest.raises(ValueError, match="std_floor must be > 0"):
+        sampler.chain_log_prob(params, CFG, out.memory, out.goal_embed, out.chain.x, k_prime=1, std_floor=0.0)
     d = CFG.predict_size * CFG.action_dim
     expected = -d * np.log(0.1) - 0.5 * d * np.log(2 * np.pi)  # x_0 equals the mean exactly
     np.testing.assert_allclose(lp[..., 0], expected, atol=2e-3)

@@ -1,4 +1,6 @@
 """PointGoal task: observation layout, expert episodes, NaN actions, collisions, auto-reset, CLI."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -13,7 +15,9 @@ from mjx_envs.scene.core import stack_scenes
 from mjx_envs.scene.episodes import stack_episodes
 from mjx_envs.scene.families import make_scene
 from mjx_envs.scene.grid import occupancy
+from mjx_envs.robot import DINGO
 from mjx_envs.task import REASONS, PointGoal, PointGoalConfig, goal_in_robot_frame
+from mjx_envs.task import metrics as task_metrics
 from mjx_envs.wrappers import AutoResetWrapper, VmapWrapper
 
 TICKS = 220
@@ -136,3 +140,15 @@ def test_config_refuses_mismatched_control_period():
     with pytest.raises(ValueError, match="multiple of control_dt"):
         PointGoalConfig(tick=0.15)
     assert PointGoalConfig(tick=0.3).controls_per_tick == 3
+    with pytest.raises(ValueError, match="multiple of robot.timestep"):
+        PointGoalConfig(robot=dataclasses.replace(DINGO, timestep=0.03))
+
+
+def test_spl_of_a_failure_is_zero_whatever_its_geodesic():
+    from types import SimpleNamespace
+
+    episode = SimpleNamespace(geodesic=jnp.array([jnp.nan, 4.0, jnp.nan]), goal=jnp.zeros((3, 2)))
+    state = SimpleNamespace(success=jnp.array([False, True, True]), path_length=jnp.array([3.0, 5.0, 4.0]),
+                            episode=episode, collisions=jnp.zeros(3, jnp.int32), steps=jnp.ones(3, jnp.int32),
+                            pose=jnp.zeros((3, 3)))
+    np.testing.assert_allclose(task_metrics(state, 0.1)["spl"], [0.0, 0.8, np.nan])

@@ -1,5 +1,6 @@
 """The jitted GRPO update on the tiny policy: ratio 1 at the start, frozen leaves untouched,
 the objective improves, micro-batching is exact, NaNs are caught."""
+import dataclasses
 from types import SimpleNamespace
 
 import jax
@@ -85,6 +86,27 @@ def test_first_ratio_is_one_and_frozen_untouched(setup):
     changed = jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b), state.trainable, trainable0))
     assert len(changed) == sum(jax.tree.leaves(mask)) and all(changed)
     assert all(jax.tree.leaves(jax.tree.map(np.array_equal, freeze.merge(trainable0, frozen0), params)))
+
+
+def test_recomputed_old_logp_ignores_the_stored_one(setup):
+    """old_logp "recomputed": the denominator comes from the collecting params by the update's own
+    program, so a stored value off by 5 nats changes nothing and the first ratio is 1."""
+    params, _, groups, upd = setup
+    cfg = dataclasses.replace(GCFG, old_logp="recomputed")
+    recompute = update.make_update(CFG, cfg, update.UpdateConfig(micro_groups=4))
+    state = update.create_train_state(params, cfg)
+    behaviour = jax.device_get(state.behaviour)
+    wrong = dict(groups, logp_old=groups["logp_old"] + 5.0)
+    state, metrics = recompute(state, stack(wrong, two_epochs()), jax.random.key(0))
+    m = jax.device_get(metrics)
+    assert m["approx_kl"][0] < 1e-9 and abs(m["ratio_min"][0] - 1) < 1e-4 and abs(m["ratio_max"][0] - 1) < 1e-4
+    assert m["approx_kl"][1] > 1e-7
+    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, jax.device_get(state.behaviour), behaviour)))
+    start = freeze.partition(params, freeze.trainable_mask(params, GCFG.freeze))[0]
+    stored, _ = upd(update.create_train_state(params, GCFG), stack(groups, two_epochs()), jax.random.key(0))
+    for a, b, p0 in zip(jax.tree.leaves(state.trainable), jax.tree.leaves(stored.trainable), jax.tree.leaves(start)):
+        step = np.abs(np.asarray(b) - p0).max()
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-3 * step + 1e-8)
 
 
 def test_objective_improves_on_a_fixed_batch(setup):

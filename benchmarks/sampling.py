@@ -198,6 +198,11 @@ def bench_torch(torch, model, device, cfg, b, g, reps):
     return out, mem
 
 
+def jax_torch_device() -> str:
+    """The torch device matching JAX's default backend."""
+    return "cuda" if jax.default_backend() == "gpu" else "cpu"
+
+
 def torch_baseline(preset: str, batches: list[int], g: int, reps: int, timeout_s: float) -> dict:
     """The PyTorch baseline in a process of its own (no CUDA context shared with JAX, which makes
     its inputs on the CPU there): {batch: ({mode: seconds}, peak GiB)}; {} if it fails or runs
@@ -213,21 +218,26 @@ def torch_baseline(preset: str, batches: list[int], g: int, reps: int, timeout_s
     if done.returncode != 0:
         stage(f"PyTorch baseline failed (exit {done.returncode}): {done.stderr[-2000:]}")
         return {}
-    rows = json.loads(done.stdout.strip().splitlines()[-1])
-    return {int(b): (times, mem) for b, (times, mem) in rows.items()}
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    want = jax_torch_device()
+    if result["device"] != want:  # a CPU torch against GPU JAX would inflate every ratio ~100x
+        stage(f"PyTorch baseline ran on {result['device']}, JAX on {want}: no same-device baseline, none reported")
+        return {}
+    return {int(b): (times, mem) for b, (times, mem) in result["rows"].items()}
 
 
 def torch_worker(args) -> None:
-    """Child side of ``torch_baseline``: prints one JSON line {batch: [{mode: s}, peak GiB]}."""
+    """Child side of ``torch_baseline``: prints one JSON line {"device": torch device,
+    "rows": {batch: [{mode: s}, peak GiB]}}."""
     cfg = policy_preset(args.preset)
     t0 = time.perf_counter()
     ref = torch_reference(cfg)
     stage(f"PyTorch baseline on {ref[2]} built in {time.perf_counter() - t0:.1f} s")
     rows = {}
     for b in (int(x) for x in args.batches.split(",")):
-        rows[b] = bench_torch(*ref, cfg, b, args.samples, max(2, args.reps // 3))
+        rows[b] = bench_torch(*ref, cfg, b, args.samples, max(3, args.reps // 2))
         stage(f"PyTorch B={b}: {rows[b][0]}")
-    print(json.dumps(rows))
+    print(json.dumps({"device": ref[2], "rows": rows}))
 
 
 # -- report ------------------------------------------------------------------------------

@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("convert", help="torch checkpoint -> converted directory (orbax params)")
     p.add_argument("ckpt")
     p.add_argument("out_dir")
-    p.add_argument("--no-strict", action="store_true", help="carry unexpected keys as extras, allow missing ones")
+    p.add_argument("--no-strict", action="store_true", help="carry unexpected keys as extras, allow missing ones, skip the NaN/inf and non-float weight checks")
     p.add_argument("--overwrite", action="store_true")
     _add_infer_options(p)
     p.set_defaults(func=_convert)

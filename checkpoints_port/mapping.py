@@ -375,7 +375,8 @@ def infer_config(
     ``vit_heads``; NavDP's 8 and 6 by default), LayerNorm eps, diffusion steps, samples
     (config defaults). Of image_size and queries_per_frame one is assumed (qpf = 16 unless
     given) and the other derived, with memory_size, from former_pe / former_query rows.
-    Only the keys needed are read; :func:`check_state_dict` verifies the rest.
+    Each size is the majority over all keys that carry it, so a damaged tensor cannot set the config;
+    :func:`check_state_dict` then names the odd ones.
     """
     shapes = shapes_of(state_dict)
 

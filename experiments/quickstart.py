@@ -1,6 +1,6 @@
 """Quickstart: the shipped pretrained policy, evaluated before and after a short GRPO fine-tune.
 
-    python -m experiments.quickstart [--out runs/quickstart]          # 9-11 min on a 2-core CPU (9 min 49 s measured)
+    python -m experiments.quickstart [--out runs/quickstart]          # about 9-10 min on a 2-core CPU (9 min 49 s, 8 min 47 s measured)
     python -m experiments.quickstart --iterations 2 --eval-episodes 4 # longer
     python -m experiments.quickstart --tiny --max-time 1               # minutes: the code path only
 
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shutil
 import sys
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 from checkpoints_port.torch_reader import CheckpointError
 from jaxnav import evaluate, pretrained, train
 from jaxnav.collect import CollectConfig
+from jaxnav.fileio import atomic_write_json, atomic_write_text
 from jaxnav.grpo import GRPOConfig
 from jaxnav.update import UpdateConfig
 
@@ -108,8 +108,8 @@ def run(args, source: str, pcfg, params) -> dict:
     summary = {"before": {k: before[k] for k in METRICS}, "after": {k: after[k] for k in METRICS},
                "policy": source, "eval_scenes": list(specs), "episodes": len(specs) * args.eval_episodes,
                "seed": args.seed, "wall_time_s": time.perf_counter() - t0, "smoke_run": True}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    (out / "summary.md").write_text(table(summary["before"], summary["after"], summary["episodes"]))
+    atomic_write_text(out / "summary.md", table(summary["before"], summary["after"], summary["episodes"]))
+    atomic_write_json(out / "summary.json", summary)
     plot(summary, out / "before_after.png")
     return summary
 

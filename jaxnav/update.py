@@ -6,7 +6,8 @@ Group batch layout (one row per observation group; what `GroupBuffer` stores):
   goal_embed  [N, D]             goal embedding (zeros for ``nogoal``)
   chain_x     [N, G, K+1, T, A]  the sampled reverse chain (``Chain.x``)
   logp_old    [N, G]             sampling-time log-likelihood of the last K' reverse steps,
-                                 ``Chain.log_prob[..., -K':].sum(-1)``
+                                 ``Chain.log_prob[..., -K':].sum(-1)`` (read with old_logp "stored";
+                                 "recomputed" recomputes it under ``TrainState.behaviour``)
   rewards     [N, G]
 
 ``update`` takes S minibatches stacked on a leading axis: every leaf [S, M, ...] with

@@ -31,6 +31,15 @@ def test_a_pytorch_baseline_past_its_time_is_reported_missing(capsys):
     assert "no result within 0 s" in captured.err
 
 
+def test_a_pytorch_baseline_on_another_device_is_not_reported(capsys, monkeypatch):
+    monkeypatch.setattr(sampling, "jax_torch_device", lambda: "cuda")  # as if JAX ran on a GPU
+    sampling.main(["--preset", "tiny", "--batches", "1", "--samples", "2", "--reps", "1",
+                   "--precisions", "float32", "--torch-batches", "1"])
+    captured = capsys.readouterr()
+    assert "| 1 | torch |" not in captured.out and "PyTorch baseline missing for B = [1]" in captured.out
+    assert "PyTorch baseline ran on cpu, JAX on cuda" in captured.err
+
+
 def test_eval_tick_benchmark_times_the_tick_and_its_parts(capsys):
     from benchmarks import eval_tick
     eval_tick.main(["--policy", "random:tiny:0", "--scenes", "cluttered-easy:0", "--episodes", "2", "--ticks", "1",

@@ -33,17 +33,22 @@ def _batch(family: str, n: int):
     return stack_scenes(scenes), stack_episodes(list(pools))
 
 
-def _rate(fn, state, ticks: int) -> float:
-    """Ticks/s of ``state = fn(state)`` after one warm-up call."""
+def _rates(fn, state, ticks: int, windows: int) -> list[float]:
+    """Ticks/s of ``state = fn(state)`` in each of ``windows`` windows of ``ticks``, after one warm-up call."""
     state = jax.block_until_ready(fn(state))
-    start = time.perf_counter()
-    for _ in range(ticks):
-        state = fn(state)
-    jax.block_until_ready(state)
-    return ticks / (time.perf_counter() - start)
+    out = []
+    for _ in range(windows):
+        start = time.perf_counter()
+        for _ in range(ticks):
+            state = fn(state)
+        jax.block_until_ready(state)
+        out.append(ticks / (time.perf_counter() - start))
+    return out
 
 
-def bench(family: str, batch: int, ticks: int, mpc_unroll: bool = False) -> dict:
+def bench(family: str, batch: int, ticks: int, mpc_unroll: bool = False, windows: int = 3) -> dict:
+    """Median ticks/s of the full tick and of each part over ``windows`` windows; ``full_range`` the
+    full tick's lowest and highest window."""
     scenes, pools = _batch(family, batch)
     cfg = PointGoalConfig(mpc=mpc.MPCConfig(unroll=mpc_unroll))
     env = PointGoal(jax.tree.map(lambda x: np.asarray(x[0]), scenes), cfg)
@@ -62,10 +67,13 @@ def bench(family: str, batch: int, ticks: int, mpc_unroll: bool = False) -> dict
     t0 = time.perf_counter()
     jax.block_until_ready(full(states))
     compile_s = time.perf_counter() - t0
-    rates = {"full": _rate(full, states, ticks), "physics+mpc": _rate(advance, states.env, ticks),
-             "camera": _rate(observe, states.env, ticks), "mpc": _rate(control_only, states.env.controls, ticks),
-             "physics": _rate(lambda d: physics_only(states.env.scene, d), states.env.data, ticks)}
-    return {"batch": batch, "compile_s": compile_s, **rates}
+    windows_of = {"full": _rates(full, states, ticks, windows),
+                  "physics+mpc": _rates(advance, states.env, ticks, windows),
+                  "camera": _rates(observe, states.env, ticks, windows),
+                  "mpc": _rates(control_only, states.env.controls, ticks, windows),
+                  "physics": _rates(lambda d: physics_only(states.env.scene, d), states.env.data, ticks, windows)}
+    return {"batch": batch, "compile_s": compile_s, "full_range": (min(windows_of["full"]), max(windows_of["full"])),
+            **{k: float(np.median(v)) for k, v in windows_of.items()}}
 
 
 def main(argv=None):
@@ -73,6 +81,7 @@ def main(argv=None):
     ap.add_argument("--family", default="cluttered-easy")
     ap.add_argument("--batches", type=int, nargs="+", default=[16, 64, 256])
     ap.add_argument("--ticks", type=int, default=20)
+    ap.add_argument("--windows", type=int, default=3, help="timed windows of --ticks each; medians reported")
     ap.add_argument("--quick", action="store_true", help="batch 16 only, 5 timed ticks")
     ap.add_argument("--mpc-unroll", action="store_true", help="MPC loops unrolled (MPCConfig.unroll)")
     args = ap.parse_args(argv)
@@ -80,12 +89,14 @@ def main(argv=None):
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {dev.device_kind}   family: {args.family}   jax {jax.__version__}   "
           f"MPC unrolled: {args.mpc_unroll}")
-    print(f"{'batch':>6} {'ticks/s':>9} {'env steps/s':>12} {'phys+mpc ticks/s':>17} {'camera ticks/s':>15} "
-          f"{'mpc ticks/s':>12} {'physics ticks/s':>16} {'compile s':>10}")
+    print(f"medians of {args.windows} windows of {ticks} ticks")
+    print(f"{'batch':>6} {'ticks/s':>9} {'range':>15} {'env steps/s':>12} {'phys+mpc ticks/s':>17} "
+          f"{'camera ticks/s':>15} {'mpc ticks/s':>12} {'physics ticks/s':>16} {'compile s':>10}")
     for b in batches:
-        r = bench(args.family, b, ticks, args.mpc_unroll)
-        print(f"{b:>6} {r['full']:>9.2f} {r['full'] * b:>12.1f} {r['physics+mpc']:>17.2f} {r['camera']:>15.2f} "
-              f"{r['mpc']:>12.2f} {r['physics']:>16.2f} {r['compile_s']:>10.1f}", flush=True)
+        r = bench(args.family, b, ticks, args.mpc_unroll, args.windows)
+        lo, hi = r["full_range"]
+        print(f"{b:>6} {r['full']:>9.2f} {f'{lo:.1f}-{hi:.1f}':>15} {r['full'] * b:>12.1f} {r['physics+mpc']:>17.2f} "
+              f"{r['camera']:>15.2f} {r['mpc']:>12.2f} {r['physics']:>16.2f} {r['compile_s']:>10.1f}", flush=True)
 
 
 if __name__ == "__main__":

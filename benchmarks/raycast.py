@@ -5,7 +5,8 @@
 Scenes: a walled arena (4 boxes) plus boxes with yaw and upright cylinders (half each) up to
 P primitives, different per env; cameras at random poses 0.3 m above the floor. Rows:
 ``jax`` (``render`` vmapped over B envs at WxH, depth + shaded RGB), ``mujoco`` (CPU
-``mj_multiRay`` over the same frame's rays of env 0, one thread, depth only) and, where JAX
+``mj_multiRay`` over the same frames' rays of the first 16 envs, one frame after another on
+one thread, depth only: a one-core baseline, not a same-device ratio on a GPU) and, where JAX
 runs on a GPU, ``mjx`` (``mjx.ray`` vmapped over rays and frames; it has no cylinder
 intersection, so cylinders are missed). Appends a section with the device to
 benchmarks/RESULTS.md unless ``--no-write`` (``--quick`` never writes).
@@ -82,13 +83,19 @@ def _model(s):
     return m, mujoco.MjData(m)
 
 
-def bench_mujoco(s, pos, xmat, size, repeats, cfg):
-    m, d = _model(s)
-    mujoco.mj_forward(m, d)
-    vec = _rays(xmat, *size, cfg)
-    gid, dist = np.zeros(len(vec), np.int32), np.zeros(len(vec))
-    cast = lambda: mujoco.mj_multiRay(m, d, np.asarray(pos, np.float64), vec.ravel(), None, 1, -1, gid, dist, None,
-                                      len(vec), np.inf)
+def bench_mujoco(scenes, pos, xmat, size, repeats, cfg):
+    """Seconds to cast one frame per (scene, pose), one after another on one thread."""
+    frames = []
+    for s, p, x in zip(scenes, pos, xmat):
+        m, d = _model(s)
+        mujoco.mj_forward(m, d)
+        frames.append((m, d, np.asarray(p, np.float64), _rays(x, *size, cfg).ravel()))
+    n = len(frames[0][3]) // 3
+    gid, dist = np.zeros(n, np.int32), np.zeros(n)
+
+    def cast():
+        for m, d, p, vec in frames:
+            mujoco.mj_multiRay(m, d, p, vec, None, 1, -1, gid, dist, None, n, np.inf)
     return _time(cast, repeats)
 
 
@@ -105,7 +112,7 @@ def bench_mjx(s, pos, xmat, size, repeats, cfg):
 
 
 def run(batches=(16, 64, 256, 1024), prims=(16, 64, 256), size=(224, 224), repeats=5, mjx_baseline=None,
-        mjx_max_batch: int = 64) -> list[dict]:
+        mjx_max_batch: int = 64, mujoco_frames: int = 16) -> list[dict]:
     """One row per (method, primitives, batch) with seconds per call, rays/s and frames/s."""
     cfg = camera.CameraConfig()
     gpu = jax.default_backend() == "gpu"
@@ -117,7 +124,8 @@ def run(batches=(16, 64, 256, 1024), prims=(16, 64, 256), size=(224, 224), repea
         pos, xmat = poses(max(batches))
         row = lambda method, b, t: rows.append({"method": method, "prims": p, "batch": b, "seconds": t,
                                                 "rays_per_s": b * rays / t, "frames_per_s": b / t})
-        row("mujoco", 1, bench_mujoco(scenes[0], pos[0], xmat[0], size, repeats, cfg))
+        n = min(mujoco_frames, max(batches))  # the same scenes and poses as the first n JAX envs
+        row("mujoco", n, bench_mujoco(scenes[:n], pos[:n], xmat[:n], size, repeats, cfg))
         for b in batches:
             row("jax", b, bench_jax(stack_scenes(scenes[:b]), pos[:b], xmat[:b], size, repeats, cfg))
             if mjx_baseline and b <= mjx_max_batch:
@@ -153,8 +161,8 @@ def main(argv=None):
     if not (args.quick or args.no_write):
         with RESULTS.open("a") as f:
             f.write(f"\n## Ray caster ({datetime.date.today()}): {dev.device_kind}\n\n"
-                    f"`python -m benchmarks.raycast` — {head}. mujoco: CPU mj_multiRay, one frame of env 0, "
-                    f"depth only; mjx: mjx.ray (no cylinders).\n\n{text}\n")
+                    f"`python -m benchmarks.raycast` — {head}. mujoco: CPU mj_multiRay, the first "
+                    f"envs' frames on one thread, depth only; mjx: mjx.ray (no cylinders).\n\n{text}\n")
 
 
 if __name__ == "__main__":

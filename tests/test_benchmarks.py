@@ -87,3 +87,11 @@ def test_grpo_update_benchmark_runs_its_quick_configuration(capsys):
     out = capsys.readouterr().out
     row = next(l for l in out.splitlines() if l.startswith("| full | float32 | 8 |"))
     assert row.endswith("| 0.0e+00 | 0.000 |")  # first ratio exactly 1: kl0 0, nothing clipped
+
+
+def test_env_step_benchmark_reports_medians_over_windows():
+    from benchmarks import env_step
+    r = env_step.bench("cluttered-easy", 1, 1, windows=2)
+    lo, hi = r["full_range"]
+    assert 0 < lo <= r["full"] <= hi
+    assert all(r[k] > 0 for k in ("physics+mpc", "camera", "mpc", "physics"))

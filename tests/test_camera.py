@@ -189,5 +189,6 @@ def test_bad_inputs_raise():
 def test_benchmark_quick_runs():
     rows = raycast.run(batches=(2,), prims=(16,), size=(32, 18), repeats=1, mjx_baseline=False)
     assert {r["method"] for r in rows} >= {"jax", "mujoco"}
+    assert [r["batch"] for r in rows if r["method"] == "mujoco"] == [2]  # the same two scenes and poses
     assert all(r["rays_per_s"] > 0 for r in rows)
     assert "rays/s" in raycast.table(rows)

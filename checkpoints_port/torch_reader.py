@@ -108,8 +108,14 @@ def _latin1_bytes(text, encoding="latin1"):
     return text.encode("latin1")
 
 
+def _bytearray(*args):
+    if args and not isinstance(args[0], (bytes, str)):  # bytearray(n) would allocate what the file asks for
+        raise CheckpointError(f"refused: checkpoint calls bytearray({type(args[0]).__name__})")
+    return bytearray(*args)
+
+
 def _allowed_globals() -> dict:
-    builtins = {b.__name__: b for b in (set, frozenset, bytearray, complex)}
+    builtins = {"set": set, "frozenset": frozenset, "bytearray": _bytearray, "complex": complex}
     # protocol-2 pickles name the builtins module __builtin__
     allowed = {(m, n): b for n, b in builtins.items() for m in ("builtins", "__builtin__")}
     allowed |= {

@@ -212,6 +212,9 @@ def test_malicious_pickles_are_refused(tmp_path):
     os_system = b"\x80\x02cos\nsystem\nX" + len(command).to_bytes(4, "little") + command + b"\x85R."  # os.system(cmd)
     evil_eval = pickle.dumps(_Evil(eval, f"open({str(marker)!r}, 'w')"), protocol=4)
     cases = [(os_system, "os.system"), (evil_eval, "builtins.eval")]
+    _torch_like_zip(tmp_path / "big.ckpt", pickle.dumps(_Evil(bytearray, 1 << 40), protocol=2))
+    with pytest.raises(CheckpointError, match=r"refused: checkpoint calls bytearray\(int\)"):
+        read_state_dict(tmp_path / "big.ckpt")
     for i, (payload, name) in enumerate(cases):
         _torch_like_zip(tmp_path / f"z{i}.ckpt", payload)
         (tmp_path / f"p{i}.pkl").write_bytes(payload)

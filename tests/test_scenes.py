@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
-from pxr import Gf, Usd, UsdGeom
+from pxr import Gf, Sdf, Usd, UsdGeom
 
 from mjx_envs import camera
 from mjx_envs.scene import episodes as ep
@@ -432,6 +432,21 @@ def test_usd_unresolved_reference_and_faceless_mesh(tmp_path):
     s.Save()
     with pytest.warns(UserWarning, match="/M has no points or faces"):
         assert load_usd(tmp_path / "faceless.usda").box_visible.sum() == 1
+
+
+def test_usd_display_color_is_inherited(tmp_path):
+    s = _stage(tmp_path / "colour.usda", up="Z", mpu=1.0)
+    parent = UsdGeom.Xform.Define(s, "/red")
+    UsdGeom.PrimvarsAPI(parent.GetPrim()).CreatePrimvar(
+        "displayColor", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.constant).Set([Gf.Vec3f(1, 0, 0)])
+    UsdGeom.Cube.Define(s, "/red/inherits")
+    UsdGeom.Cube.Define(s, "/red/own").GetDisplayColorAttr().Set([Gf.Vec3f(0, 0, 1)])
+    UsdGeom.XformCommonAPI(s.GetPrimAtPath("/red/own")).SetTranslate(Gf.Vec3d(3, 0, 0))
+    s.Save()
+    scene = load_usd(tmp_path / "colour.usda")
+    vis = scene.box_valid & scene.box_visible
+    rgb = scene.box_rgb[vis][np.argsort(scene.box_pos[vis, 0])]
+    np.testing.assert_allclose(rgb, [(1, 0, 0), (0, 0, 1)])
 
 
 def test_an_empty_mesh_file_is_named(tmp_path):

@@ -85,7 +85,7 @@ def _finite(prim, name, value):
 def _colour(prim) -> np.ndarray:
     from pxr import UsdGeom
 
-    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("displayColor")  # constant primvars inherit
     value = pv.ComputeFlattened() if pv and pv.HasValue() else None
     if value is None or len(value) == 0:
         return np.asarray(DEFAULT_RGB)

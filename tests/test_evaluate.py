@@ -1,4 +1,5 @@
 """Evaluation on fixed episodes (tiny policy, very short episodes)."""
+import functools
 import json
 
 import jax
@@ -34,7 +35,12 @@ def test_batch_sizes_halve_down_to_the_smallest_batch():
 def test_packing_the_running_episodes_changes_no_episode(tmp_path, monkeypatch):
     """Two of four episodes start next to their goal and end at once; the other two then run in a
     batch of 2 and must end exactly as they do in the batch of 4 (same noise per env)."""
+    from mjx_envs import mpc, task
     from mjx_envs.scene import episodes as ep
+    # the random policy may point behind the base, which then turns on the spot and is not slow
+    # enough to arrive: without the turn, the two near-goal episodes end at their first tick
+    no_turn = functools.partial(task.PointGoalConfig, mpc=mpc.MPCConfig(turn_in_place_deg=None))
+    monkeypatch.setattr(evaluate.task, "PointGoalConfig", no_turn)
     pairs = np.array(ep.read_pairs(evaluate.episodes_file("cluttered-hard:100"))[:4])
     pairs[:2, 2:4] = pairs[:2, 0:2] + [0.3, 0.0]
     spec = f"cluttered-hard:100?episodes={ep.write_pairs(tmp_path / 'four.npy', pairs)}"

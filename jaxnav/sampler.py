@@ -94,8 +94,33 @@ def _apply(model, params, method, *args):
     return model.apply({"params": params}, *args, method=method)
 
 
+_GOAL_SHAPES = {"pointgoal": lambda s: (3,), "imagegoal": lambda s: (s, s, 3), "pixelgoal": lambda s: (s, s, 1)}
+
+
+def check_observation(obs: Observation, cfg: PolicyConfig, task: str, noise: Noise | None = None) -> None:
+    """ValueError naming the first array whose shape does not fit ``cfg`` and ``task`` (at trace time)."""
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+    b, s, m = obs.images.shape[0], cfg.image_size, cfg.memory_size
+    want = {"images": (b, m, s, s, 3), "depth": (b, s, s, 1)}
+    if task != "nogoal":
+        want["goal"] = (b, *_GOAL_SHAPES[task](s))
+    if noise is not None:
+        g = noise.init.shape[1] if noise.init.ndim == 4 else 0
+        want |= {"noise.init": (b, g, cfg.predict_size, cfg.action_dim),
+                 "noise.steps": (cfg.diffusion_steps, b, g, cfg.predict_size, cfg.action_dim)}
+    got = {"images": obs.images, "depth": obs.depth, "goal": obs.goal,
+           "noise.init": None if noise is None else noise.init, "noise.steps": None if noise is None else noise.steps}
+    for name, shape in want.items():
+        have = None if got[name] is None else tuple(got[name].shape)
+        if have != shape:
+            raise ValueError(f"{name} has shape {have}, expected {shape} for task {task!r} with this policy config "
+                             f"(batch {b}, image {s}, memory {m})")
+
+
 def encode(params, cfg: PolicyConfig, obs: Observation, task: str, precision: str = "float32"):
     """Memory tokens [B, Q, D] and goal embedding [B, D] (zeros for ``nogoal``)."""
+    check_observation(obs, cfg, task)
     model = _model(cfg, precision)
     memory = _apply(model, params, NavDP.encode_memory, obs.images, obs.depth)
     current = obs.images[:, -1]
@@ -179,6 +204,7 @@ def _pick_values(critic, actions, task: str):
 def sample(params, cfg: PolicyConfig, obs: Observation, noise: Noise, task: str = "pointgoal",
            precision: str = "float32", std_floor: float = 0.1, unroll: int = 1) -> Samples:
     """Sample G = noise.init.shape[1] candidates for each of B observations (one compiled program)."""
+    check_observation(obs, cfg, task, noise)
     with precision_scope(precision):
         memory, goal = encode(params, cfg, obs, task, precision)
         actions, chain, static = denoise(params, cfg, memory, goal, noise, precision, std_floor, unroll)

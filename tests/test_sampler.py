@@ -113,3 +113,17 @@ def test_bad_arguments_are_named():
         sampler.chain_log_prob({}, CFG, None, None, None, k_prime=0)
     with pytest.raises(ValueError, match="precision"):
         sampler.cast_params({}, "fp8")
+
+
+@pytest.mark.parametrize("field, shape, named", [
+    ("images", (B, CFG.memory_size, CFG.image_size + 1, CFG.image_size, 3), "images"),
+    ("images", (B, CFG.memory_size - 1, CFG.image_size, CFG.image_size, 3), "images"),
+    ("depth", (B + 1, CFG.image_size, CFG.image_size, 1), "depth"),
+    ("goal", (B, 2), "goal")])
+def test_observations_of_the_wrong_shape_are_named(setup, field, shape, named):
+    params, obs, noise, _ = setup
+    bad = obs.replace(**{field: jnp.zeros(shape)})
+    with pytest.raises(ValueError, match=rf"^{named} has shape \({shape[0]}, .*expected"):
+        sampler.sample(params, CFG, bad, noise)
+    with pytest.raises(ValueError, match="noise.init has shape"):
+        sampler.sample(params, CFG, obs, sampler.draw_noise(jax.random.key(0), CFG, B + 1, G))

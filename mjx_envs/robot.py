@@ -136,14 +136,18 @@ class Physics:
         return jnp.sum(robot & (c.dist < 0)).astype(jnp.int32)
 
     def step(self, model: mjx.Model, data: mjx.Data, v, w) -> tuple[mjx.Data, jax.Array]:
-        """One control period at body-frame command (v, w); returns data and max contacts over substeps."""
+        """One control period at body-frame command (v, w); returns data and the max contact count
+        over the states the period reaches (each substep's result, the period's end included)."""
         def sub(d, _):
             yaw = d.qpos[2]
             d = mjx.step(model, d.replace(ctrl=jnp.stack([v * jnp.cos(yaw), v * jnp.sin(yaw), w])))
             return d, self.contacts(d)
 
+        # mjx.step collides the state it starts from: substep i's count is the state substep i-1
+        # reached, so the period's first count belongs to the last period and its end is collided here
         data, n = jax.lax.scan(sub, data, None, length=self.substeps)
-        return data, n.max()
+        end = self.contacts(mjx.collision(model, mjx.kinematics(model, data)))
+        return data, jnp.maximum(n[1:].max(initial=0), end)
 
 
 def body_velocity(data: mjx.Data) -> jax.Array:

@@ -154,3 +154,26 @@ def test_mpc_turns_toward_side_point():
     x = np.asarray(track(traj, jnp.zeros(3), 80)[0])
     assert np.abs(x[9, :2]).max() < 0.05 and x[9, 2] > 0.4
     np.testing.assert_allclose(x[-1, :2], [0.0, 1.0], atol=0.1)
+
+
+def test_contacts_are_counted_in_the_period_that_reaches_them():
+    """A period's count covers the states it reaches, its end included (CPU MuJoCo collides
+    each period's end state as the reference), not the state it starts from."""
+    scene = small_scene()
+    physics = Physics.build(scene)
+    qpos, contacts = drive(physics, jax.tree.map(lambda x: jnp.asarray(x)[None], scene),
+                           jnp.zeros((1, 3)), jnp.array([[0.5, 0.0]]), 60)
+    m = mujoco.MjModel.from_xml_string(scene_xml(scene, pad=True, mesh=False))
+    d = mujoco.MjData(m)
+    robot = m.geom("robot_collider").id
+
+    def penetrating(q):
+        d.qpos[:] = q
+        mujoco.mj_forward(m, d)
+        c = d.contact[:d.ncon]
+        return int(np.sum(((c.geom1 == robot) | (c.geom2 == robot)) & (c.dist < 0)))
+
+    end = np.array([penetrating(q) for q in np.asarray(qpos[0], np.float64)])
+    n = np.asarray(contacts[0])
+    assert end.any() and np.all(n[end > 0] > 0)
+    assert int(np.argmax(n > 0)) == int(np.argmax(end > 0))

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
-from pxr import Gf, Sdf, Usd, UsdGeom
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
 
 from mjx_envs import camera
 from mjx_envs.scene import episodes as ep
@@ -447,6 +447,41 @@ def test_usd_display_color_is_inherited(tmp_path):
     vis = scene.box_valid & scene.box_visible
     rgb = scene.box_rgb[vis][np.argsort(scene.box_pos[vis, 0])]
     np.testing.assert_allclose(rgb, [(1, 0, 0), (0, 0, 1)])
+
+
+def test_usd_preview_surface_colour_wins_over_display_color(tmp_path):
+    s = _stage(tmp_path / "material.usda", up="Z", mpu=1.0)
+
+    def material(name, colour=None, texture=False):
+        mat = UsdShade.Material.Define(s, f"/Looks/{name}")
+        shader = UsdShade.Shader.Define(s, f"/Looks/{name}/surface")
+        shader.CreateIdAttr("UsdPreviewSurface")
+        if colour is not None:
+            shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*colour))
+        if texture:
+            tex = UsdShade.Shader.Define(s, f"/Looks/{name}/tex")
+            tex.CreateIdAttr("UsdUVTexture")
+            shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(
+                tex.ConnectableAPI(), "rgb")
+        mat.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        return mat
+
+    group = UsdGeom.Xform.Define(s, "/green")
+    UsdShade.MaterialBindingAPI.Apply(group.GetPrim()).Bind(material("green", (0, 1, 0)))
+    cubes = {}
+    for i, name in enumerate(["/green/inherits", "/green/over_display", "/textured", "/unauthored"]):
+        cubes[name] = UsdGeom.Cube.Define(s, name)
+        cubes[name].GetDisplayColorAttr().Set([Gf.Vec3f(0, 0, 1)])
+        UsdGeom.XformCommonAPI(cubes[name].GetPrim()).SetTranslate(Gf.Vec3d(3 * i, 0, 0))
+    UsdShade.MaterialBindingAPI.Apply(cubes["/textured"].GetPrim()).Bind(material("tex", texture=True))
+    UsdShade.MaterialBindingAPI.Apply(cubes["/unauthored"].GetPrim()).Bind(material("plain"))
+    s.Save()
+    scene = load_usd(tmp_path / "material.usda")
+    vis = scene.box_valid & scene.box_visible
+    rgb = scene.box_rgb[vis][np.argsort(scene.box_pos[vis, 0])]
+    # bound material (inherited binding too), a textured one falls back to displayColor, an
+    # unauthored diffuseColor is UsdPreviewSurface's 0.18 grey
+    np.testing.assert_allclose(rgb, [(0, 1, 0), (0, 1, 0), (0, 0, 1), (0.18, 0.18, 0.18)], atol=1e-6)
 
 
 def test_an_empty_mesh_file_is_named(tmp_path):

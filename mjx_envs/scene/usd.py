@@ -19,6 +19,8 @@ Errors: an unreadable stage, a reference, payload or sublayer that does not reso
 points, sizes or transforms, and malformed meshes or instancers raise ``ValueError`` naming the
 file or prim; other geometry types (Cone, Plane, Points, curves,
 NURBS) are skipped with a warning.
+Colours: a bound UsdPreviewSurface's ``diffuseColor`` (a textured one is not read), else the
+inherited ``displayColor``, else a default grey.
 """
 from __future__ import annotations
 
@@ -82,14 +84,35 @@ def _finite(prim, name, value):
     return a
 
 
+def _material_colour(prim):
+    """diffuseColor of the UsdPreviewSurface bound to ``prim`` (inherited bindings count), or None
+    when no such material is bound or its colour comes from a texture."""
+    from pxr import UsdShade
+
+    material = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+    shader = material.ComputeSurfaceSource()[0] if material else None
+    if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
+        return None
+    diffuse = shader.GetInput("diffuseColor")
+    if diffuse and diffuse.HasConnectedSource():
+        return None
+    value = diffuse.Get() if diffuse else None
+    return (0.18, 0.18, 0.18) if value is None else value  # unauthored: UsdPreviewSurface's fallback
+
+
 def _colour(prim) -> np.ndarray:
+    """A bound UsdPreviewSurface's diffuseColor (as a renderer shows it), else displayColor
+    (constant primvars inherit), else the default."""
     from pxr import UsdGeom
 
-    pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("displayColor")  # constant primvars inherit
-    value = pv.ComputeFlattened() if pv and pv.HasValue() else None
-    if value is None or len(value) == 0:
+    value = _material_colour(prim)
+    if value is None:
+        pv = UsdGeom.PrimvarsAPI(prim).FindPrimvarWithInheritance("displayColor")
+        flat = pv.ComputeFlattened() if pv and pv.HasValue() else None
+        value = flat[0] if flat is not None and len(flat) else None
+    if value is None:
         return np.asarray(DEFAULT_RGB)
-    return np.clip(np.asarray(value[0], np.float64), 0.0, 1.0)
+    return np.clip(np.asarray(value, np.float64), 0.0, 1.0)
 
 
 def _upright(m, tol: float = 1e-6):

@@ -1,7 +1,7 @@
 """A disk-backed buffer of observation groups, keyed by episode.
 
 A group is a nested dict of numpy-compatible arrays with fixed shapes and dtypes (the
-first group added sets the schema), e.g. memory tokens (Q, D), goal (3,), chain
+first group added sets the schema), e.g. memory tokens (Q, D), goal (2,), chain
 (G, K+1, 24, 3), rewards (G,), old log-probs (G,). Groups are packed as records of one
 structured dtype into shards of `shard_groups` records; each shard is one .npy file,
 written to a temporary name and moved into place with os.replace, and read back through

@@ -44,13 +44,18 @@ class CollectConfig:
 
 def policy_observation(obs, cfg: PolicyConfig) -> sampler.Observation:
     """Env observation (NavDP's 224 layout, batched) -> the policy's input size and memory."""
-    images = obs.rgb[:, -cfg.memory_size:]
-    depth = obs.depth
+    return policy_inputs(obs.rgb, obs.depth, obs.goal, cfg)
+
+
+def policy_inputs(rgb, depth, goal, cfg: PolicyConfig) -> sampler.Observation:
+    """RGB frames (B, T, 224, 224, 3) in [0, 1], depth (B, 224, 224, 1) and goal (B, 3) in NavDP's
+    layout -> the policy's input size and memory."""
+    images = rgb[:, -cfg.memory_size:]
     s = cfg.image_size
     if images.shape[-2] != s:
         images = jax.image.resize(images, (*images.shape[:2], s, s, 3), "linear")
         depth = jax.image.resize(depth, (depth.shape[0], s, s, 1), "linear")
-    return sampler.Observation(images=images, depth=depth, goal=obs.goal)
+    return sampler.Observation(images=images, depth=depth, goal=goal)
 
 
 def choose(samples: sampler.Samples, rewards, rule: str, key) -> jax.Array:
@@ -81,11 +86,11 @@ def make_tick(policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.R
         traj_xy = jnp.cumsum(samples.actions / 4.0, axis=-2)[..., :2]  # before the short-trajectory rule
         occ, infl = jax.vmap(lambda d: reward.occupancy_grids(d, reward_cfg))(obs.depth)
         terms = jax.vmap(lambda t, goal, o, i: reward.reward_terms(t, goal, o, i, reward_cfg))(
-            traj_xy, obs.goal, occ, infl)
+            traj_xy, obs.target, occ, infl)
         rewards = reward.total(terms)
         pick = choose(samples, rewards, cfg.executed, k_pick)
         chosen = jnp.take_along_axis(samples.trajectories, pick[:, None, None, None], axis=1)[:, 0]
-        groups = groups_from_samples(samples, rewards, grpo_cfg.k_prime) | {"occ": occ, "infl": infl, "goal": obs.goal}
+        groups = groups_from_samples(samples, rewards, grpo_cfg.k_prime) | {"occ": occ, "infl": infl, "target": obs.target}
         state = env.step(state, chosen)
         return state, groups, state.ended, state.finished
 

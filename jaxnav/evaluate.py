@@ -85,7 +85,7 @@ def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env, n: int):
 @jax.jit
 def _candidate_rewards(actions, obs):
     """GRPO rewards [B, G] of the candidates, for the pictures (not needed to act)."""
-    return reward.batch_group_reward(jnp.cumsum(actions / 4.0, axis=-2)[..., :2], obs.goal, obs.depth,
+    return reward.batch_group_reward(jnp.cumsum(actions / 4.0, axis=-2)[..., :2], obs.target, obs.depth,
                                      reward.RewardConfig())
 
 
@@ -219,7 +219,7 @@ def draw_bundles(out_dir, seed, shots):
         a_img.set_xlim(0, obs.frames.shape[-2])
         a_img.set_ylim(obs.frames.shape[-3], 0)
         a_img.set_title(f"camera, tick {t}")
-        a_top.plot(-float(obs.goal[i, 1]), float(obs.goal[i, 0]), "r*", ms=12)
+        a_top.plot(-float(obs.target[i, 1]), float(obs.target[i, 0]), "r*", ms=12)  # the goal the rewards score
         a_top.set_aspect("equal")
         a_top.set_title("candidates (robot frame, x forward)")
         fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=a_top, label="reward")

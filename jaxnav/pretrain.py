@@ -37,7 +37,7 @@ from flax import struct
 from tqdm.auto import tqdm
 
 from jaxnav import diffusion, sampler
-from jaxnav.collect import policy_observation
+from jaxnav.collect import policy_inputs
 from jaxnav.config import PolicyConfig, policy_from_dict, to_dict
 from jaxnav.envs import env_scenes, load_scene
 from jaxnav.fileio import atomic_write, atomic_write_json
@@ -370,8 +370,7 @@ def create_state(params, pcfg: PretrainConfig) -> PretrainState:
 
 
 def _observation(batch, cfg: PolicyConfig) -> sampler.Observation:
-    obs = task.Observation(frames=batch["frames"], depth=batch["depth"], goal=batch["goal"])
-    return policy_observation(obs, cfg)
+    return policy_inputs(batch["frames"].astype(jnp.float32) / 255.0, batch["depth"], batch["goal"], cfg)
 
 
 def device_grids(grids: dict) -> dict:

@@ -3,9 +3,9 @@
 A local occupancy grid is built from the depth image alone (no simulator state), so the
 reward is in-graph and jittable. Robot frame: x forward, y left, origin at the robot's base
 (the frame of the trajectories and the goal); the camera sits ``camera_x`` ahead of it.
-The goal scored against is the one the policy sees: NavDP's input goal, clipped to x in
-[0, 10] and |y| <= 10 m (`mjx_envs.task.goal_in_robot_frame`), so a goal behind the robot
-counts as one beside it, and one farther than 10 m ahead as 10 m ahead.
+The goal g scored against is the true one in the robot frame (the env's ``Observation.target``),
+not the policy's clipped input goal (x in [0, 10]): scored against that, a candidate that stays
+put would earn the success bonus whenever the goal is right behind the robot.
 Grid cell (i, j) covers x in [x_min + i res, x_min + (i + 1) res), likewise j for y.
 """
 from __future__ import annotations

@@ -105,7 +105,7 @@ def _keys(seed: int, iteration: int) -> dict:
 
 @functools.lru_cache(maxsize=8)
 def make_scorer(policy_cfg: PolicyConfig, precision: str, reward_cfg: reward.RewardConfig):
-    """Jitted mean reward of fresh samples on stored observations (memory, goal, grids), sampled in
+    """Jitted mean reward of fresh samples on stored observations (memory, goal embedding, reward target, grids), sampled in
     ``precision`` as the collection samples; one per policy, precision and reward config and
     process (runs that differ only in seed or schedule share it)."""
 
@@ -117,7 +117,7 @@ def make_scorer(policy_cfg: PolicyConfig, precision: str, reward_cfg: reward.Rew
             actions, _, _ = sampler.denoise(params, policy_cfg, groups["memory"], groups["goal_embed"], noise, precision)
         traj_xy = jnp.cumsum(actions / 4.0, axis=-2)[..., :2]
         terms = jax.vmap(lambda t, goal, occ, infl: reward.reward_terms(t, goal, occ, infl, reward_cfg))(
-            traj_xy, groups["goal"], groups["occ"], groups["infl"])
+            traj_xy, groups["target"], groups["occ"], groups["infl"])
         return reward.total(terms).mean()
 
     return score

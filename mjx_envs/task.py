@@ -76,7 +76,8 @@ class Observation:
 
     frames: jax.Array  # (memory, 224, 224, 3) uint8, oldest first, zero frames in front
     depth: jax.Array  # (224, 224, 1) metres, 0 outside [depth_min, depth_max]
-    goal: jax.Array  # (3,) (x, y, 1) robot frame, x forward, clipped
+    goal: jax.Array  # (3,) (x, y, 1) robot frame, x forward, clipped: the policy's input
+    target: jax.Array  # (2,) the goal's (x, y) in the robot frame, unclipped: what rewards score against
 
     @property
     def rgb(self) -> jax.Array:
@@ -114,11 +115,16 @@ class EnvState:
 REASONS = ("running", "invalid", "collision", "arrived", "stuck", "timeout")  # by priority
 
 
+def robot_frame(xy, pose) -> jax.Array:
+    """World point ``xy`` (2,) in the frame of ``pose`` = (x, y, yaw): x forward, y left."""
+    d = xy - pose[:2]
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    return jnp.stack([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+
+
 def goal_in_robot_frame(goal_xy, pose, clip=(10.0, 10.0)) -> jax.Array:
     """NavDP point goal (x, y, 1): ``goal_xy`` in the frame of ``pose``, clipped."""
-    d = goal_xy - pose[:2]
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    x, y = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    x, y = robot_frame(goal_xy, pose)
     return jnp.stack([jnp.clip(x, 0.0, clip[0]), jnp.clip(y, -clip[1], clip[1]), jnp.ones_like(x)])
 
 
@@ -158,14 +164,15 @@ class PointGoal:
         rgb = jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)
         frames = jnp.concatenate([state.obs.frames[1:], rgb[None]])
         goal = goal_in_robot_frame(state.episode.goal, state.pose, self.cfg.goal_clip)
-        return state.replace(obs=Observation(frames, depth, goal))
+        return state.replace(obs=Observation(frames, depth, goal, robot_frame(state.episode.goal, state.pose)))
 
     def init(self, key: jax.Array, scene: Scene, episode: Episode) -> EnvState:
         """Start-of-episode state with an empty frame queue (no rendering)."""
         cfg = self.cfg
         pose = jnp.asarray(episode.start, jnp.float32)
         size = camera.NAVDP_SIZE
-        obs = Observation(jnp.zeros((cfg.memory, size, size, 3), jnp.uint8), jnp.zeros((size, size, 1)), jnp.zeros(3))
+        obs = Observation(jnp.zeros((cfg.memory, size, size, 3), jnp.uint8), jnp.zeros((size, size, 1)), jnp.zeros(3),
+                          jnp.zeros(2))
         zero_i, zero_f, false = jnp.int32(0), jnp.float32(0.0), jnp.bool_(False)
         return EnvState(
             scene=scene, episode=episode, data=self.physics.init(pose), obs=obs,

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from jaxnav import reward as R
+from mjx_envs.task import goal_in_robot_frame, robot_frame
 
 CFG = R.RewardConfig()
 NX, NY = CFG.grid_shape
@@ -48,6 +49,17 @@ def test_goal_accepts_navdp_point_goal():
     a = terms_of(straight(), (6.0, 0.4))
     b = terms_of(straight(), (6.0, 0.4, 1.0))
     assert a == b
+
+
+def test_staying_put_earns_nothing_with_the_goal_behind():
+    """Scored against the true goal 3 m behind, a candidate that stays put has no success bonus
+    (against the policy's clipped input goal, (0, 0.1), it would have one)."""
+    stay = np.zeros((24, 2))
+    pose, goal = jnp.array([0.0, 0.0, 0.0]), jnp.array([-3.0, 0.1])
+    target = robot_frame(goal, pose)
+    t = terms_of(stay, target)
+    assert t["success"] == 0.0 and np.isclose(t["distance"], -0.1 * np.hypot(3.0, 0.1))
+    assert terms_of(stay, goal_in_robot_frame(goal, pose))["success"] == 10.0
 
 
 def test_smoothness_and_zigzag_alternating():

@@ -16,7 +16,7 @@ from mjx_envs.scene.episodes import stack_episodes
 from mjx_envs.scene.families import make_scene
 from mjx_envs.scene.grid import occupancy
 from mjx_envs.robot import DINGO
-from mjx_envs.task import REASONS, PointGoal, PointGoalConfig, goal_in_robot_frame
+from mjx_envs.task import REASONS, PointGoal, PointGoalConfig, goal_in_robot_frame, robot_frame
 from mjx_envs.task import metrics as task_metrics
 from mjx_envs.wrappers import AutoResetWrapper, VmapWrapper
 
@@ -81,8 +81,11 @@ def test_observation_layout(setup):
     d = goal - start[:2]
     expect = [np.clip(c * d[0] + s * d[1], 0, 10), np.clip(-s * d[0] + c * d[1], -10, 10), 1.0]
     np.testing.assert_allclose(obs.goal, expect, atol=1e-4)
+    np.testing.assert_allclose(obs.target, [c * d[0] + s * d[1], -s * d[0] + c * d[1]], atol=1e-4)  # unclipped
     g = goal_in_robot_frame(jnp.array([20.0, -20.0]), jnp.array([0.0, 0.0, np.pi / 2]))
     np.testing.assert_allclose(g, [0.0, -10.0, 1.0], atol=1e-5)  # behind: x clipped to 0, y to -10
+    np.testing.assert_allclose(robot_frame(jnp.array([20.0, -20.0]), jnp.array([0.0, 0.0, np.pi / 2])),
+                               [-20.0, -20.0], atol=1e-5)
     g = goal_in_robot_frame(jnp.array([1.0, 3.0]), jnp.array([1.0, 1.0, np.pi / 2]))
     np.testing.assert_allclose(g, [2.0, 0.0, 1.0], atol=1e-5)
 

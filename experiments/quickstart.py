@@ -100,6 +100,8 @@ def run(args, source: str, pcfg, params) -> dict:
     specs = tuple(s for s in args.eval_scenes.split(",") if s)
     for part in ("before", "train", "after"):  # a fresh run: nothing of an earlier one in the same --out
         shutil.rmtree(out / part, ignore_errors=True)
+    for name in ("summary.json", "summary.md", "before_after.png"):
+        (out / name).unlink(missing_ok=True)
     t0 = time.perf_counter()
     before = evaluate.evaluate(params, pcfg, specs, [args.seed], ecfg, out / "before")["mean"]
     train.train(cfg, out / "train", policy=source)
@@ -109,8 +111,8 @@ def run(args, source: str, pcfg, params) -> dict:
                "policy": source, "eval_scenes": list(specs), "episodes": len(specs) * args.eval_episodes,
                "seed": args.seed, "wall_time_s": time.perf_counter() - t0, "smoke_run": True}
     atomic_write_text(out / "summary.md", table(summary["before"], summary["after"], summary["episodes"]))
-    atomic_write_json(out / "summary.json", summary)
     plot(summary, out / "before_after.png")
+    atomic_write_json(out / "summary.json", summary)  # last: its presence marks a finished run
     return summary
 
 

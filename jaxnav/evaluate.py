@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from jaxnav.collect import policy_observation, summarize
 from jaxnav.config import PolicyConfig
 from jaxnav.envs import env_scenes, load_scene
 from jaxnav.fileio import atomic_write_json, atomic_write_text
+from jaxnav.runlog import policy_digest
 from mjx_envs import task, wrappers
 from mjx_envs.scene import episodes as ep
 
@@ -239,6 +241,12 @@ def aggregate(records: list[dict]) -> dict:
     return {"per_seed": per_seed, "mean": mean, "episodes": len(records)}
 
 
+def settings(specs, seeds, cfg: EvalConfig) -> dict:
+    """What an evaluation's figures depend on besides the policy (kept in its summary)."""
+    return {"scenes": list(specs), "seeds": [int(s) for s in seeds], "episodes_per_scene": cfg.episodes_per_scene,
+            "max_episode_time": cfg.max_episode_time, "stop_threshold": cfg.stop_threshold, "precision": cfg.precision}
+
+
 def markdown(summary: dict, title: str) -> str:
     lines = [f"### {title}", "", "| seed | episodes | SR | SPL | collisions / episode | episodes with a collision |",
              "|---|---|---|---|---|---|"]
@@ -252,8 +260,12 @@ def markdown(summary: dict, title: str) -> str:
 
 
 def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, out_dir) -> dict:
-    """Runs every seed, writes ``episodes.json``, ``summary.json`` and ``summary.md`` to ``out_dir``."""
+    """Runs every seed, writes ``episodes.json``, ``summary.json`` and ``summary.md`` to ``out_dir``.
+
+    The summary also records what made it: the settings (`settings`), the policy's digest, the
+    device and the wall time."""
     out_dir = Path(out_dir)
+    t0 = time.monotonic()
     for spec in specs:
         have = len(load_scene(spec, cfg.episodes_per_scene)[1])
         if have < cfg.episodes_per_scene:
@@ -262,7 +274,9 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
     records = []
     for seed in seeds:
         records += run_episodes(params, policy_cfg, specs, cfg, seed, out_dir if cfg.pictures else None)
-    summary = {**aggregate(records), "precision": cfg.precision}
+    summary = {**aggregate(records), **settings(specs, seeds, cfg),
+               "policy_digest": policy_digest(params), "device": jax.devices()[0].device_kind,
+               "seconds": round(time.monotonic() - t0, 1)}
     atomic_write_json(out_dir / "episodes.json", records)
     atomic_write_text(out_dir / "summary.md", markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))
     atomic_write_json(out_dir / "summary.json", summary)  # last: its presence marks the evaluation done

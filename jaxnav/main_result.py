@@ -3,8 +3,9 @@
 Pretrained vs GRPO-FT5 on the seen (training pool) and unseen (held-out) splits of the
 ``cluttered-hard`` and ``home`` families, three seeds. The jobs run in a fixed order: per
 (family, seed) the pretrained evaluations, the GRPO run and its evaluations. An
-evaluation is done once its ``summary.json`` exists (written after ``episodes.json``), a
-GRPO run once its last iteration is in ``metrics.jsonl`` or it has diverged (recorded with the
+evaluation is done once its ``summary.json`` exists (written after ``episodes.json``) and
+records the protocol's settings (and, pretrained, the policy's digest), a
+GRPO run once its last iteration is in ``metrics.jsonl``, both its evaluations are done, or it has diverged (recorded with the
 results, ``grpo-ft5/FAMILY/diverged-seedS.json``: it ends there and its best checkpoint, else
 its starting policy, is what gets evaluated); a
 killed job is redone (evaluation) or resumed (training), so the protocol spans as many
@@ -14,6 +15,7 @@ JSON and names the diverged runs.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from dataclasses import dataclass, field
@@ -24,7 +26,7 @@ import numpy as np
 from jaxnav import evaluate, train
 from jaxnav.collect import summarize
 from jaxnav.fileio import atomic_write_json, atomic_write_text
-from jaxnav.runlog import Checkpoints
+from jaxnav.runlog import Checkpoints, policy_digest
 
 SEEDS = (1234, 42, 10)
 FAMILIES = {"cluttered-hard": ("paper", ("seen", "unseen")), "home": ("paper-home", ("home-seen", "home-unseen"))}
@@ -109,10 +111,36 @@ def diverged(results: Path, family: str, seed: int) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+@functools.lru_cache(maxsize=4)
+def _digest(source: str) -> str:
+    return policy_digest(train._base_policy(source)[1])
+
+
+def stale(p: Protocol, job: Job, results: Path) -> str | None:
+    """Why an evaluation's results on disk do not count (None when they do): missing, or made
+    with other settings or (pretrained) another policy than the protocol's."""
+    path = eval_dir(results, job) / "summary.json"
+    if not path.exists():
+        return "not run"
+    summary = json.loads(path.read_text())
+    want = evaluate.settings(p.split_specs[job.split], [job.seed], p.eval_config(job.split))
+    differ = [k for k, v in want.items() if summary.get(k) != v]
+    if differ:
+        return f"made with other settings ({', '.join(differ)})"
+    if job.policy == "pretrained" and summary.get("policy_digest") != _digest(p.policy):
+        return f"made with another policy than {p.policy!r}"
+    return None
+
+
 def done(p: Protocol, job: Job, results: Path, runs: Path) -> bool:
+    """An evaluation: its results count (`stale`). A GRPO run: its last iteration is logged, it
+    has diverged, or both its evaluations are done (its run directory is not kept)."""
     if job.kind == "eval":
-        return (eval_dir(results, job) / "summary.json").exists()
+        return stale(p, job, results) is None
     if diverged(results, job.family, job.seed) is not None:
+        return True
+    if all(stale(p, e, results) is None for e in jobs(p)
+           if e.kind == "eval" and e.policy == "grpo-ft5" and (e.family, e.seed) == (job.family, job.seed)):
         return True
     last = p.train_config(job.family, job.seed).iterations - 1
     return any(r.get("iteration") == last for r in _json_lines(run_dir(runs, job.family, job.seed) / "metrics.jsonl"))
@@ -178,7 +206,8 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None,
         if deadline is not None and time.monotonic() + need > deadline:
             print(f"-- stopping before: {job} (too little time left)", flush=True)
             break
-        print(f"-- {job}", flush=True)
+        why = stale(p, job, Path(results)) if job.kind == "eval" else "not run"
+        print(f"-- {job}" + ("" if why == "not run" else f" (again: the results there were {why})"), flush=True)
         t0 = time.monotonic()
         run_job(p, job, Path(results), Path(runs), deadline)
         log.parent.mkdir(parents=True, exist_ok=True)
@@ -191,12 +220,16 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None,
     return completed
 
 
-def seed_means(results, policy: str, family: str, split: str, seed: int) -> dict | None:
-    """SR, SPL, collisions of one evaluation, from its per-episode records (None if not run)."""
-    path = eval_dir(Path(results), Job("eval", family, seed, policy, split)) / "episodes.json"
-    if not (path.parent / "summary.json").exists():
+def seed_means(p: Protocol, results, policy: str, family: str, split: str, seed: int) -> dict | None:
+    """SR, SPL, collisions of one evaluation from its per-episode records, with the device and
+    seconds it ran (None if not run or its results do not count: `stale`)."""
+    job = Job("eval", family, seed, policy, split)
+    if stale(p, job, Path(results)) is not None:
         return None
-    return summarize(json.loads(path.read_text()))
+    path = eval_dir(Path(results), job)
+    summary = json.loads((path / "summary.json").read_text())
+    return {**summarize(json.loads((path / "episodes.json").read_text())),
+            "device": summary["device"], "seconds": summary["seconds"]}
 
 
 def mean_std(values) -> str:
@@ -208,19 +241,22 @@ def mean_std(values) -> str:
 def table(p: Protocol, results) -> str:
     """Markdown: mean +- sample std over the seeds run, per family, split and policy; gains of GRPO-FT5;
     the GRPO runs that diverged."""
-    lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode | device, minutes / seed |",
+             "|---|---|---|---|---|---|---|---|---|"]
     gains = []
     for family, (_, splits) in p.families.items():
         for split in splits:
             by_seed = {}
             for policy in POLICIES:
-                by_seed[policy] = {s: m for s in p.seeds if (m := seed_means(results, policy, family, split, s)) is not None}
+                by_seed[policy] = {s: m for s in p.seeds
+                                   if (m := seed_means(p, results, policy, family, split, s)) is not None}
                 evals = list(by_seed[policy].values())
                 if not evals:
-                    lines.append(f"| {family} | {split} | {policy} | 0 | - | not run | | |")
+                    lines.append(f"| {family} | {split} | {policy} | 0 | - | not run | | | |")
                     continue
                 cells = [mean_std([r[m] for r in evals]) for m in METRICS]
+                cells.append(", ".join(sorted({r["device"] for r in evals})) + ", "
+                             + " / ".join(f"{r['seconds'] / 60:.1f}" for r in evals))
                 lines.append(f"| {family} | {split} | {policy} | {len(evals)} | {evals[0]['episodes']} | " + " | ".join(cells) + " |")
             paired = [s for s in p.seeds if s in by_seed["pretrained"] and s in by_seed["grpo-ft5"]]
             if paired:

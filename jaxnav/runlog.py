@@ -1,6 +1,7 @@
 """Run bookkeeping: metrics (JSONL + TensorBoard + PNG plots) and atomic orbax checkpoints."""
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -8,6 +9,7 @@ import warnings
 from collections import deque
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jaxnav.fileio import atomic_write, atomic_write_text
@@ -182,3 +184,13 @@ class Checkpoints:
     def close(self) -> None:
         self.latest.close()
         self.best.close()
+
+
+def policy_digest(params) -> str:
+    """SHA-256 of the parameters' paths, dtypes and values (identifies a policy wherever it lies)."""
+    h = hashlib.sha256()
+    for path, leaf in sorted(jax.tree_util.tree_flatten_with_path(params)[0], key=lambda x: jax.tree_util.keystr(x[0])):
+        a = np.asarray(leaf)
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import math
 import shutil
@@ -41,7 +40,8 @@ from jaxnav.collect import (Collector, CollectConfig, NonFiniteRewards, Snapshot
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
 from jaxnav.fileio import atomic_write_json
 from jaxnav.grpo import GRPOConfig
-from jaxnav.runlog import CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics
+from jaxnav.runlog import (CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics,
+                           policy_digest)
 from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
 
 SNAPSHOT_S = 60.0  # seconds between snapshots of a collection in progress; no iteration starts closer to a deadline
@@ -440,16 +440,6 @@ def check_resumable(run: dict, cfg: TrainConfig, source: str, params, run_dir) -
     if source != run["policy_source"] and policy_digest(params) != run.get("policy_digest"):
         raise ValueError(f"cannot resume {run_dir}: it was started from other parameters "
                          f"({run['policy_source']!r}); leave the policy out to resume with its own")
-
-
-def policy_digest(params) -> str:
-    """SHA-256 of the parameters' paths, dtypes and values (identifies a policy wherever it lies)."""
-    h = hashlib.sha256()
-    for path, leaf in sorted(jax.tree_util.tree_flatten_with_path(params)[0], key=lambda x: jax.tree_util.keystr(x[0])):
-        a = np.asarray(leaf)
-        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape}".encode())
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
 
 
 def replace_nested(cfg, **overrides):

@@ -31,10 +31,22 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     done = main_result.run_pending(TINY, results, runs)
     assert [j.kind for j in done] == ["eval", "train", "eval", "eval"]
     assert main_result.run_pending(TINY, results, runs) == []  # all done: nothing runs again
+    shutil.rmtree(runs)  # not kept across sessions: a run whose evaluations are done is not redone
+    assert all(main_result.done(TINY, j, results, runs) for j in main_result.jobs(TINY))
+    # results made with other settings or (pretrained) another policy do not count
+    longer = main_result.Protocol(**{**TINY.__dict__, "max_episode_time": 2.0})
+    assert main_result.stale(longer, done[0], results) == "made with other settings (max_episode_time)"
+    other = main_result.Protocol(**{**TINY.__dict__, "policy": "random:tiny:1"})
+    assert main_result.stale(other, done[0], results) == "made with another policy than 'random:tiny:1'"
+    assert main_result.stale(other, done[-1], results) is None  # grpo-ft5: the run's own policy
+    assert not main_result.done(other, done[0], results, runs) and "not run" in main_result.table(other, results)
     records = json.loads((main_result.eval_dir(results, done[-1]) / "episodes.json").read_text())
     assert len(records) == 2 and {r["seed"] for r in records} == {7}
     text = main_result.table(TINY, results)
     assert text.count("| cluttered-easy |") == 4 and "not run" not in text
+    summary = json.loads((main_result.eval_dir(results, done[-1]) / "summary.json").read_text())
+    assert summary["episodes_per_scene"] == 2 and summary["seeds"] == [7] and len(summary["policy_digest"]) == 64
+    assert f"| {summary['device']}, {summary['seconds'] / 60:.1f} |" in text
     assert "cluttered-easy / a (1 paired seeds): SR" in text and "cluttered-easy / b (1 paired seeds): SR" in text
     doc = tmp_path / "RESULTS.md"
     doc.write_text("# Results\n\nintro\n")

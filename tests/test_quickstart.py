@@ -31,6 +31,20 @@ def test_quickstart_tiny_end_to_end(tmp_path, capsys):
     assert not stale.exists() and list((out / "before").glob("bundle_*.png"))  # nothing left of the earlier run
 
 
+def test_a_failed_run_leaves_no_earlier_summary(tmp_path, monkeypatch):
+    out = tmp_path / "qs"
+    out.mkdir()
+    (out / "summary.json").write_text('{"before": {}, "after": {}}')  # an earlier run's
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("evaluation failed")
+
+    monkeypatch.setattr(quickstart.evaluate, "evaluate", fail)
+    with pytest.raises(RuntimeError, match="evaluation failed"):
+        quickstart.main(["--tiny", "--out", str(out)])
+    assert not (out / "summary.json").exists()
+
+
 def test_default_configs_are_valid():
     """The README's main command builds these (its end-to-end run takes ~10 min: not a test)."""
     cfg, ecfg = quickstart.configs(quickstart.parse([]))

@@ -41,6 +41,8 @@ def trainable_mask(params, preset_or_n: str | int = "FT5"):
     """Pytree of bool like params: True for the trainable leaves of a preset or of the
     top `preset_or_n` decoder layers (an int) plus the action head."""
     depth = decoder_depth(params)
+    if isinstance(preset_or_n, str) and preset_or_n not in PRESETS:
+        raise ValueError(f"unknown fine-tuning preset {preset_or_n!r}; one of {sorted(PRESETS)} or a layer count")
     n = PRESETS[preset_or_n] if isinstance(preset_or_n, str) else preset_or_n
     n = depth if n is None else n
     if not 0 <= n <= depth:

@@ -50,6 +50,11 @@ class GRPOConfig:
             raise ValueError(f"old_logp must be one of {OLD_LOGP}, got {self.old_logp!r}")
 
 
+# |log r| beyond this is clamped before exp (e^20 ~ 4.9e8, far outside any clip range): exp
+# overflows float32 near 88, and inf x A = 0 (a zero-spread group) would make the loss NaN
+MAX_LOG_RATIO = 20.0
+
+
 def zero_spread(rewards: jax.Array) -> jax.Array:
     """(B,) bool: groups whose G rewards are all equal. rewards: (B, G)."""
     return jnp.all(rewards == rewards[:, :1], axis=1)
@@ -86,7 +91,7 @@ def kl_k3(logp_ref: jax.Array, logp_new: jax.Array) -> jax.Array:
     log-probabilities summed over the K' steps, so it estimates the KL of the whole
     K'-step chain segment.
     """
-    d = logp_ref - logp_new
+    d = jnp.clip(logp_ref - logp_new, -MAX_LOG_RATIO, MAX_LOG_RATIO)
     return jnp.exp(d) - d - 1.0
 
 
@@ -109,8 +114,9 @@ def grpo_loss(
     Returns:
       loss scalar, and metrics: pg_loss, kl_ref (when logp_ref is given), approx_kl =
       mean((r - 1) - log r), clip_fraction = mean(|r - 1| > e), ratio and advantage stats.
+      log r is clamped to +-MAX_LOG_RATIO (a sample beyond it adds no gradient).
     """
-    log_ratio = logp_new - logp_old
+    log_ratio = jnp.clip(logp_new - logp_old, -MAX_LOG_RATIO, MAX_LOG_RATIO)
     ratio = jnp.exp(log_ratio)
     surrogate = ratio * advantages
     if cfg.clip:

@@ -65,6 +65,8 @@ def test_mask_names_exact_modules():
     assert not any(jax.tree.leaves({k: mask[k] for k in frozen}))
     with pytest.raises(ValueError):
         freeze.trainable_mask(p, 17)
+    with pytest.raises(ValueError, match="unknown fine-tuning preset 'FT3'"):
+        freeze.trainable_mask(p, "FT3")
 
 
 def test_partition_merge_round_trip():

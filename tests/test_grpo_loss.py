@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnav.grpo import GRPOConfig, grpo_loss, group_advantages, kl_k3, reward_metrics
+from jaxnav.grpo import MAX_LOG_RATIO, GRPOConfig, grpo_loss, group_advantages, kl_k3, reward_metrics
 
 CFG = GRPOConfig()
 NO_CLIP = dataclasses.replace(CFG, clip=False)
@@ -91,6 +91,22 @@ def test_kl_penalty():
     assert float(loss0) == 0.0 and float(m0["kl_ref"]) == pytest.approx(kl, rel=1e-6)
     with pytest.raises(ValueError):
         grpo_loss(new, new, adv, cfg)
+
+
+@pytest.mark.parametrize("cfg", [CFG, NO_CLIP, dataclasses.replace(CFG, kl_beta=0.1)])
+def test_a_huge_log_ratio_gives_a_finite_loss_and_gradient(cfg):
+    """log r = 90 overflows exp in float32; with A = 0 (a zero-spread group) inf x 0 was NaN."""
+    old = jnp.zeros((2, 3))
+    new = jnp.array([[90.0, 0.0, -90.0], [90.0, 1.0, -1.0]])
+    adv = jnp.array([[0.0, 0.0, 0.0], [-1.0, 0.5, 0.5]])
+
+    def f(lp):
+        return grpo_loss(lp, old, adv, cfg, logp_ref=old)
+
+    (loss, m), g = jax.value_and_grad(f, has_aux=True)(new)
+    assert np.isfinite(float(loss)) and np.all(np.isfinite(np.asarray(g)))
+    assert float(m["ratio_max"]) == pytest.approx(math.exp(MAX_LOG_RATIO), rel=1e-5)
+    assert float(g[0, 0]) == 0.0 and float(g[1, 0]) == 0.0  # clamped: no gradient from beyond the bound
 
 
 @pytest.mark.parametrize("bad, match", [({"std_floor": 0.0}, "std_floor must be > 0"), ({"k_prime": 0}, "k_prime")])

@@ -144,8 +144,12 @@ def test_wall_lands_in_its_cells():
 
 
 def test_camera_matches_the_robot():
+    from mjx_envs import camera
     from mjx_envs.robot import DINGO
     assert (CFG.camera_x, CFG.camera_height) == (DINGO.cam_x, DINGO.cam_z)
+    fx, fy, cx, cy = camera.intrinsics(camera.CameraConfig(), camera.NAVDP_SIZE, camera.NAVDP_HEIGHT)
+    top = (camera.NAVDP_SIZE - camera.NAVDP_HEIGHT) / 2  # the rows of padding above the content
+    np.testing.assert_allclose([CFG.fx, CFG.fy, CFG.cx, CFG.cy], [fx, fy, cx, cy + top], rtol=1e-6)
 
 
 def test_rendered_wall_is_in_the_base_frame():

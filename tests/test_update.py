@@ -99,7 +99,7 @@ def test_recomputed_old_logp_ignores_the_stored_one(setup):
     wrong = dict(groups, logp_old=groups["logp_old"] + 5.0)
     state, metrics = recompute(state, stack(wrong, two_epochs()), jax.random.key(0))
     m = jax.device_get(metrics)
-    assert m["approx_kl"][0] < 1e-9 and abs(m["ratio_min"][0] - 1) < 1e-4 and abs(m["ratio_max"][0] - 1) < 1e-4
+    assert abs(m["approx_kl"][0]) < 1e-9 and abs(m["ratio_min"][0] - 1) < 1e-4 and abs(m["ratio_max"][0] - 1) < 1e-4
     assert m["approx_kl"][1] > 1e-7
     assert all(jax.tree.leaves(jax.tree.map(np.array_equal, jax.device_get(state.behaviour), behaviour)))
     start = freeze.partition(params, freeze.trainable_mask(params, GCFG.freeze))[0]

@@ -7,8 +7,10 @@ structured dtype into shards of `shard_groups` records; each shard is one .npy f
 written to a temporary name and moved into place with os.replace, and read back through
 np.memmap. RAM holds one shard's write cache and a small index.
 
-Only the latest `capacity_episodes` episodes are kept, "latest" by the order in which
-episode ids first appear; groups of an evicted episode that arrive later are dropped, and
+Only the latest `capacity_episodes` finished episodes are kept, "latest" by the order in which
+they are closed (`close`, as they end); an open episode (groups added, not closed yet) does not
+count and is kept until `discard_open` drops it (a collection has at most one per env, so memory
+stays bounded). Groups of an evicted episode that arrive later are dropped, and
 a shard file is deleted once all its groups are evicted (a shard listed in the latest
 `state_dict` snapshot only by `release` after the next one, so that the snapshot on disk stays
 loadable until the next is written).
@@ -44,7 +46,7 @@ def as_generator(rng) -> np.random.Generator:
 
 
 class GroupBuffer:
-    """Groups on disk in `directory`, the latest `capacity_episodes` episodes kept.
+    """Groups on disk in `directory`, the latest `capacity_episodes` closed episodes kept.
 
     A new buffer does not read `directory`: call `load(state)` to resume, or `clear()`.
     Don't add groups while iterating `sample_minibatches`.
@@ -65,6 +67,7 @@ class GroupBuffer:
         self._cache_episodes = np.zeros(self.shard_groups, np.int64)
         self._n = 0  # rows used in the cache
         self._live: dict[int, None] = {}  # live episode ids, oldest first
+        self._closed: dict[int, None] = {}  # the closed ones (live or with no groups), in close order
         self._evicted: set[int] = set()
         self._next_shard = 0
         self._pinned: set[str] = set()  # shards of the latest snapshot
@@ -106,17 +109,31 @@ class GroupBuffer:
                 raise ValueError(f"{k}: shape {v.shape[1:]} != {self._dtype[k].shape} (n={n})")
 
     def _admit(self, episode: int) -> bool:
-        if episode in self._live:
-            return True
         if episode in self._evicted:
             return False
         self._live[episode] = None
-        if len(self._live) > self.capacity_episodes:
-            oldest = next(iter(self._live))
-            del self._live[oldest]
-            self._evicted.add(oldest)
-            self._drop_dead_shards()
         return True
+
+    def close(self, episodes) -> None:
+        """Mark ``episodes`` finished, in order; beyond `capacity_episodes` closed ones the
+        earliest closed are evicted."""
+        for e in (int(e) for e in np.asarray(episodes, np.int64).reshape(-1)):
+            if e not in self._evicted:
+                self._closed[e] = None
+        self._evict([e for e in list(self._closed)[: max(len(self._closed) - self.capacity_episodes, 0)]])
+
+    def discard_open(self) -> None:
+        """Drop every episode not closed (e.g. those still running when a collection ends)."""
+        self._evict([e for e in self._live if e not in self._closed])
+
+    def _evict(self, episodes: list[int]) -> None:
+        if not episodes:
+            return
+        for e in episodes:
+            self._live.pop(e, None)
+            self._closed.pop(e, None)
+            self._evicted.add(e)
+        self._drop_dead_shards()
 
     def _alive(self, episodes: np.ndarray) -> np.ndarray:
         return np.isin(episodes, np.fromiter(self._live, np.int64, len(self._live)))
@@ -231,12 +248,13 @@ class GroupBuffer:
             fields = [(k, self._dtype[k]) for k in self._dtype.names]
             schema = [[k, f.base.str, list(f.shape)] for k, f in fields]
         return {
-            "version": 1,
+            "version": 2,
             "capacity_episodes": self.capacity_episodes,
             "shard_groups": self.shard_groups,
             "schema": schema,
             "shards": [[name, eps.tolist()] for name, eps in self._shards],
             "live": list(self._live),
+            "closed": list(self._closed),
             "evicted": sorted(self._evicted),
             "next_shard": self._next_shard,
         }
@@ -265,6 +283,7 @@ class GroupBuffer:
             self._cache = np.zeros(self.shard_groups, self._dtype)
         self._shards = [(name, np.asarray(eps, np.int64)) for name, eps in state["shards"]]
         self._live = dict.fromkeys(int(e) for e in state["live"])
+        self._closed = dict.fromkeys(int(e) for e in state.get("closed", state["live"]))  # version 1: all closed
         self._evicted = {int(e) for e in state["evicted"]}
         self._next_shard = state["next_shard"]
         self._pinned = set(names)

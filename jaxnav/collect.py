@@ -4,7 +4,8 @@ One jitted tick: observations in NavDP's layout -> sampler (G candidates per env
 depth-image reward of every candidate (scored, not executed) -> the executed candidate
 (NavDP's critic pick by default) -> env step with auto-reset. The host loop stores every
 ``store_every``-th tick's groups in the buffer, keyed by episode, until enough episodes
-have finished. A collection can stop at a deadline and go on later exactly where it stopped
+have finished; episodes are closed in the buffer as they end, and those still running at the
+end are dropped, so the buffer holds the latest ``capacity_episodes`` finished ones. A collection can stop at a deadline and go on later exactly where it stopped
 (`Progress`, `save_progress`, `load_progress`).
 """
 from __future__ import annotations
@@ -156,6 +157,7 @@ class Collector:
                     p.reward_sum += float(groups["rewards"].mean()) * cfg.num_envs
                     p.groups_stored += cfg.num_envs
                 ended = np.asarray(ended)
+                buffer.close(p.episode_ids[ended])
                 for i in np.flatnonzero(ended):
                     p.finished.append({k: float(np.asarray(v)[i]) for k, v in info.items()})
                     p.episode_ids[i], p.next_id = p.next_id, p.next_id + 1
@@ -170,13 +172,15 @@ class Collector:
                     last_snapshot = now
                 if halt:
                     raise DeadlineReached(f"collection stopped after {p.t} ticks, {len(p.finished)} episodes")
-        buffer.flush()
-        if len(p.finished) < cfg.episodes:
+        if len(p.finished) >= cfg.episodes:
+            buffer.discard_open()  # the episodes still running: the buffer keeps finished ones only
+        else:
             tqdm.write(f"{desc}: max_ticks ({cfg.max_ticks}) reached with {len(p.finished)} of {cfg.episodes} episodes "
-                       "finished; the update uses the groups stored so far")
+                       "finished; the update uses the groups stored so far, the unfinished episodes' included")
+        buffer.flush()
         return summarize(p.finished[:cfg.episodes]) | {
-            "mean_reward": p.reward_sum / max(p.groups_stored, 1), "groups": p.groups_stored, "ticks": p.t,
-            "collect_time_s": p.seconds + time.perf_counter() - t0}
+            "mean_reward": p.reward_sum / max(p.groups_stored, 1), "groups_collected": p.groups_stored,
+            "groups": len(buffer), "ticks": p.t, "collect_time_s": p.seconds + time.perf_counter() - t0}
 
 
 @dataclass

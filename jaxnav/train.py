@@ -363,6 +363,9 @@ def load_run_policy(run_dir) -> tuple[PolicyConfig, dict]:
     """The best parameters of a training run: its policy source merged with the best trainable state."""
     run = json.loads((Path(run_dir) / "run.json").read_text())
     pcfg, params = _base_policy(run["policy_source"])
+    if policy_digest(params) != run["policy_digest"]:
+        raise ValueError(f"{run_dir}: its policy source {run['policy_source']!r} no longer holds the parameters "
+                         "the run started from, so its frozen layers cannot be rebuilt")
     grpo_cfg = GRPOConfig(**run["train"]["grpo"])
     state = create_train_state(params, grpo_cfg)
     ckpt = Checkpoints(run_dir)
@@ -426,7 +429,12 @@ def _resumable_run(run_dir) -> dict | None:
     run_file = Path(run_dir) / "run.json"
     has_ckpt = any(p.name.isdigit() for p in (Path(run_dir) / "checkpoints").glob("*"))
     has_snapshot = (Path(run_dir) / "collect" / "progress.json").exists()
-    return json.loads(run_file.read_text()) if run_file.exists() and (has_ckpt or has_snapshot) else None
+    if not (has_ckpt or has_snapshot):
+        return None
+    if not run_file.exists():
+        raise FileNotFoundError(f"cannot resume {run_dir}: it holds checkpoints or a collection snapshot "
+                                "but no run.json (its settings and policy), so nothing can be checked")
+    return json.loads(run_file.read_text())
 
 
 def check_resumable(run: dict, cfg: TrainConfig, source: str, params, run_dir) -> None:
@@ -437,7 +445,10 @@ def check_resumable(run: dict, cfg: TrainConfig, source: str, params, run_dir) -
     if differ:
         raise ValueError(f"cannot resume {run_dir}: its settings differ in {', '.join(differ)} "
                          f"(resume with the preset and overrides it was started with)")
-    if source != run["policy_source"] and policy_digest(params) != run.get("policy_digest"):
+    if policy_digest(params) != run["policy_digest"]:
+        if source == run["policy_source"]:
+            raise ValueError(f"cannot resume {run_dir}: {source!r} no longer holds the parameters the run "
+                             "started from (its frozen layers would change)")
         raise ValueError(f"cannot resume {run_dir}: it was started from other parameters "
                          f"({run['policy_source']!r}); leave the policy out to resume with its own")
 

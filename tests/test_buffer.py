@@ -20,8 +20,8 @@ def group(seq, episode, q=8, d=16):
     }
 
 
-def fill(buf, episodes, **sizes):
-    for seq, e in enumerate(episodes):
+def fill(buf, episodes, start=0, **sizes):
+    for seq, e in enumerate(episodes, start):
         buf.add(group(seq, e, **sizes), e)
 
 
@@ -58,17 +58,46 @@ def test_add_batch_and_schema_check(tmp_path):
 
 
 def test_eviction_by_episode(tmp_path):
+    """The latest 3 closed episodes are kept, latest by close order; open ones do not count."""
     buf = GroupBuffer(tmp_path, capacity_episodes=3, shard_groups=4)
-    # episodes 0, 1 first; 0 and 1 keep appearing alongside 2, 3, 4
-    episodes = [0, 1, 0, 1, 0, 1, 2, 0, 2, 3, 1, 3, 4, 4, 3, 0, 4]
-    fill(buf, episodes)
+    episodes = [0, 1, 0, 1, 0, 1, 2, 0] + [2, 3, 2, 4, 3] + [1, 4, 5]  # groups 0-7, 8-12, 13-15
+    fill(buf, episodes[:8])
+    buf.close([1, 0])  # 1 ends before 0
+    fill(buf, episodes[8:13], start=8)
+    buf.close([2, 3])  # four closed: 1 evicted
+    assert buf.episodes == [0, 2, 3, 4]
+    fill(buf, episodes[13:], start=13)  # a late group of evicted 1 is dropped
+    buf.close([4])  # 0 evicted; 5 is still open
+    assert buf.episodes == [2, 3, 4, 5]
+    buf.discard_open()
     assert buf.episodes == [2, 3, 4]
     out = buf.get(np.arange(len(buf)))
     kept = [s for s, e in enumerate(episodes) if e in (2, 3, 4)]
-    np.testing.assert_array_equal(out["seq"], kept)  # late groups of evicted 0 are dropped
+    np.testing.assert_array_equal(out["seq"], kept)
     np.testing.assert_array_equal(out["goal"][:, 1], [episodes[s] for s in kept])
     # the first shard held only episodes 0 and 1: deleted
     assert "shard_000000.npy" not in shard_files(tmp_path)
+
+
+def test_open_episodes_do_not_take_the_place_of_finished_ones(tmp_path):
+    """16 envs, 130 episodes of uneven length, capacity 128: the last 128 to finish are kept
+    (episode ids are handed out as episodes start, so start order is not finish order)."""
+    rng = np.random.default_rng(0)
+    buf = GroupBuffer(tmp_path, capacity_episodes=128, shard_groups=64)
+    running = list(range(16))
+    left = rng.integers(1, 30, 16)
+    next_id, finished, tick = 16, [], 0
+    while len(finished) < 130:
+        buf.add_batch(jax.tree.map(lambda *xs: np.stack(xs), *[group(tick, e, q=1, d=1) for e in running]), running)
+        left -= 1
+        ended = np.flatnonzero(left == 0)
+        buf.close([running[i] for i in ended])
+        for i in ended:
+            finished.append(running[i])
+            running[i], next_id, left[i] = next_id, next_id + 1, rng.integers(1, 30)
+        tick += 1
+    buf.discard_open()
+    assert sorted(buf.episodes) == sorted(finished[-128:]) and len(finished) == 130
     buf.clear()
     assert len(buf) == 0 and shard_files(tmp_path) == [] and buf.episodes == []
     fill(buf, [7, 7])
@@ -77,10 +106,14 @@ def test_eviction_by_episode(tmp_path):
 
 def test_state_dict_resume(tmp_path):
     buf = GroupBuffer(tmp_path, capacity_episodes=2, shard_groups=4)
-    fill(buf, [0, 0, 1, 1, 2, 2, 2])
+    fill(buf, [0, 0, 1, 1])
+    buf.close([0, 1])
+    fill(buf, [2, 2, 2], start=4)
+    buf.close([2])  # evicts 0
     state = json.loads(json.dumps(buf.state_dict()))
     before = buf.get(np.arange(len(buf)))
-    fill(buf, [3] * 5)  # evicts episode 1, written after the snapshot; the writer "dies"
+    fill(buf, [3] * 5, start=7)
+    buf.close([3])  # evicts episode 1, after the snapshot; the writer "dies"
     assert "shard_000000.npy" in shard_files(tmp_path)  # pinned by the snapshot
     (tmp_path / "shard_000099.npy.tmp").write_bytes(b"half a shard")
     again = GroupBuffer(tmp_path)
@@ -97,8 +130,10 @@ def test_state_dict_resume(tmp_path):
 def test_pinned_shards_deleted_at_next_snapshot(tmp_path):
     buf = GroupBuffer(tmp_path, capacity_episodes=1, shard_groups=2)
     fill(buf, [0, 0])
+    buf.close([0])
     buf.state_dict()
     fill(buf, [1, 1, 1])
+    buf.close([1])
     assert shard_files(tmp_path) == ["shard_000000.npy", "shard_000001.npy"]
     buf.state_dict()  # the first snapshot is still the one on disk ...
     assert shard_files(tmp_path) == ["shard_000000.npy", "shard_000001.npy", "shard_000002.npy"]

@@ -33,6 +33,8 @@ def test_tiny_preset_runs_two_iterations_and_reward_rises(tiny_run):
     run_dir, records = tiny_run
     assert [r["iteration"] for r in records] == [0, 1]
     assert records[1]["mean_reward"] > records[0]["mean_reward"]
+    # learning, not only another collection: fresh samples on fixed observations score higher
+    assert all(max(r["scores"]) > r["start_score"] for r in records)
     lines = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [l["iteration"] for l in lines] == [0, 1] and all("mean_reward" in l for l in lines)
     assert (run_dir / "metrics.png").exists() and (run_dir / "best").is_dir() and (run_dir / "tb").is_dir()
@@ -140,6 +142,15 @@ def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
         train.train(dataclasses.replace(train.tiny(), seed=5), tmp_path, resume=True)
     with pytest.raises(ValueError, match="started from other parameters"):
         train.train(train.tiny(), tmp_path, policy="random:tiny:1", resume=True)
+    run = json.loads((tmp_path / "run.json").read_text())
+    (tmp_path / "run.json").write_text(json.dumps({**run, "policy_digest": "0" * 64}))  # its source changed since
+    with pytest.raises(ValueError, match="no longer holds the parameters the run started from"):
+        train.train(train.tiny(), tmp_path, resume=True)
+    with pytest.raises(ValueError, match="no longer holds the parameters"):
+        train.load_run_policy(tmp_path)
+    (tmp_path / "run.json").unlink()
+    with pytest.raises(FileNotFoundError, match="no run.json"):
+        train.train(train.tiny(), tmp_path, resume=True)
 
 
 def test_non_finite_reward_stops_with_a_clear_error(tmp_path):
@@ -147,7 +158,26 @@ def test_non_finite_reward_stops_with_a_clear_error(tmp_path):
     cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, w_distance=float("nan")))
     with pytest.raises(train.TrainingDiverged, match="non-finite reward while collecting iteration 0: .* at tick 0"):
         train.train(cfg, tmp_path)  # stopped at the first tick, not after the whole collection
-    assert not (tmp_path / "best").exists() or not any((tmp_path / "best").iterdir())
+
+
+def test_a_nan_in_a_later_iteration_leaves_the_best_checkpoint_as_it_was(tmp_path, monkeypatch):
+    from jaxnav import collect
+
+    real, calls, best_after_0 = collect.Collector.collect, [], {}
+
+    def nan_in_iteration_1(self, *args, **kwargs):
+        calls.append(None)
+        if len(calls) == 2:
+            best_after_0.update({p: p.read_bytes() for p in (tmp_path / "best").rglob("*") if p.is_file()})
+            raise collect.NonFiniteRewards("non-finite candidate rewards at tick 3")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(collect.Collector, "collect", nan_in_iteration_1)
+    with pytest.raises(train.TrainingDiverged, match="non-finite reward while collecting iteration 1: .* tick 3"):
+        train.train(train.tiny(), tmp_path)
+    assert best_after_0 and {p: p.read_bytes() for p in (tmp_path / "best").rglob("*") if p.is_file()} == best_after_0
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [line["iteration"] for line in lines] == [0]
 
 
 def test_dry_run_counts_trainable_parameters(capsys):

@@ -5,8 +5,9 @@ depth-image reward of every candidate (scored, not executed) -> the executed can
 (NavDP's critic pick by default) -> env step with auto-reset. The host loop stores every
 ``store_every``-th tick's groups in the buffer, keyed by episode, until enough episodes
 have finished; episodes are closed in the buffer as they end, and those still running at the
-end are dropped, so the buffer holds the latest ``capacity_episodes`` finished ones. A collection can stop at a deadline and go on later exactly where it stopped
-(`Progress`, `save_progress`, `load_progress`).
+end are dropped, so the buffer holds the latest ``capacity_episodes`` finished ones. A
+collection can stop at a deadline and go on later exactly where it stopped (`Progress`,
+`save_progress`, `load_progress`).
 """
 from __future__ import annotations
 

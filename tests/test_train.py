@@ -160,24 +160,23 @@ def test_non_finite_reward_stops_with_a_clear_error(tmp_path):
         train.train(cfg, tmp_path)  # stopped at the first tick, not after the whole collection
 
 
-def test_a_nan_in_a_later_iteration_leaves_the_best_checkpoint_as_it_was(tmp_path, monkeypatch):
+def test_a_nan_in_a_later_iteration_leaves_the_best_checkpoint_as_it_was(tiny_run, tmp_path, monkeypatch):
+    """The finished tiny run, extended by a third iteration whose collection meets a NaN."""
     from jaxnav import collect
 
-    real, calls, best_after_0 = collect.Collector.collect, [], {}
+    run_dir, _ = tiny_run
+    shutil.copytree(run_dir, tmp_path, dirs_exist_ok=True)
+    best = {p: p.read_bytes() for p in (tmp_path / "best").rglob("*") if p.is_file()}
 
-    def nan_in_iteration_1(self, *args, **kwargs):
-        calls.append(None)
-        if len(calls) == 2:
-            best_after_0.update({p: p.read_bytes() for p in (tmp_path / "best").rglob("*") if p.is_file()})
-            raise collect.NonFiniteRewards("non-finite candidate rewards at tick 3")
-        return real(self, *args, **kwargs)
+    def nan_rewards(self, *args, **kwargs):
+        raise collect.NonFiniteRewards("non-finite candidate rewards at tick 3")
 
-    monkeypatch.setattr(collect.Collector, "collect", nan_in_iteration_1)
-    with pytest.raises(train.TrainingDiverged, match="non-finite reward while collecting iteration 1: .* tick 3"):
-        train.train(train.tiny(), tmp_path)
-    assert best_after_0 and {p: p.read_bytes() for p in (tmp_path / "best").rglob("*") if p.is_file()} == best_after_0
+    monkeypatch.setattr(collect.Collector, "collect", nan_rewards)
+    with pytest.raises(train.TrainingDiverged, match="non-finite reward while collecting iteration 2: .* tick 3"):
+        train.train(dataclasses.replace(train.tiny(), iterations=3), tmp_path, resume=True)
+    assert best and {p: p.read_bytes() for p in (tmp_path / "best").rglob("*") if p.is_file()} == best
     lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert [line["iteration"] for line in lines] == [0]
+    assert [line["iteration"] for line in lines] == [0, 1]
 
 
 def test_dry_run_counts_trainable_parameters(capsys):

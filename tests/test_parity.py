@@ -107,8 +107,10 @@ def test_pos_embed_resize_matches_torch():
     from jaxnav.model.dinov2 import resize_pos_embed
     cfg = navdp()
     vit = torch_navdp.DinoV2(3, cfg.vit, cfg.image_size)
-    torch.nn.init.normal_(vit.pos_embed)
+    torch.nn.init.normal_(vit.pos_embed, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         ref = vit.resized_pos_embed().numpy()
     got = resize_pos_embed(jnp.asarray(vit.pos_embed.detach().numpy()), cfg.grid)
-    np.testing.assert_allclose(got, ref, atol=5e-6, rtol=0)  # unit-variance table; float32 rounding
+    # unit-variance table: 16-tap float32 sums in another order differ by up to ~5e-6 (seen on
+    # unseeded tables), far below what a wrong tap or weight gives (1e-2 and more)
+    np.testing.assert_allclose(got, ref, atol=1e-5, rtol=0)

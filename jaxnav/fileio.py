@@ -1,13 +1,15 @@
 """Atomic file writes: a kill or a power cut mid-write leaves the old file or the new one, never a torn one.
 
-The content goes to ``PATH.tmp``, is flushed and fsynced, renamed onto ``PATH``, and the directory is
-fsynced so that the rename itself survives a crash. Readers that scan a directory skip or delete the
-``.tmp`` leftovers of a writer that died.
+The content goes to a temporary ``PATH.<unique>.tmp`` of its own (two writers of one path never share
+one), is flushed and fsynced, renamed onto ``PATH``, and the directory is fsynced so that the rename
+itself survives a crash; of two concurrent writers the last rename wins, whole. Readers that scan a
+directory skip or delete the ``.tmp`` leftovers of a writer that died.
 """
 from __future__ import annotations
 
 import json
 import os
+import secrets
 from pathlib import Path
 from typing import BinaryIO, Callable
 
@@ -21,11 +23,11 @@ def _fsync_dir(directory: Path) -> None:
 
 
 def atomic_write(path, write: Callable[[BinaryIO], object]) -> None:
-    """Call ``write(file)`` on ``PATH.tmp`` (binary), then move it onto ``path`` durably."""
+    """Call ``write(file)`` on a temporary next to ``path`` (binary), then move it onto ``path`` durably."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
     try:
-        with open(tmp, "wb") as f:
+        with open(tmp, "xb") as f:  # the umask's usual permissions, unlike mkstemp's 0600
             write(f)
             f.flush()
             os.fsync(f.fileno())

@@ -23,4 +23,19 @@ def test_replaces_the_content(tmp_path):
     path = tmp_path / "doc.md"
     atomic_write_text(path, "old")
     atomic_write_text(path, "new")
-    assert path.read_text() == "new" and not (tmp_path / "doc.md.tmp").exists()
+    assert path.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["doc.md"]
+
+
+def test_two_writers_of_one_path_do_not_share_a_temporary(tmp_path):
+    """A second writer starting while the first is mid-write must not truncate the first's
+    temporary: each rename moves a whole file, and the last one wins."""
+    path = tmp_path / "run.json"
+
+    def first(f):
+        f.write(b'{"writer": ')
+        atomic_write_json(path, {"writer": 2})  # a second writer of the same path, meanwhile
+        f.write(b"1}")
+
+    atomic_write(path, first)
+    assert json.loads(path.read_text()) == {"writer": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]

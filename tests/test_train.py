@@ -2,8 +2,13 @@
 import dataclasses
 import json
 import math
+import os
 import shutil
+import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -97,6 +102,38 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path, monkey
     pcfg, best = train.load_run_policy(tmp_path)
     pcfg, best_a = train.load_run_policy(run_dir)
     for a, b in zip(jax.tree.leaves(best_a), jax.tree.leaves(best)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
+def test_a_run_killed_by_sigkill_mid_checkpoint_resumes_to_the_same_parameters(tiny_run, tmp_path):
+    """A hard kill (no handler runs) as iteration 0's checkpoint starts to be written: --resume
+    finishes the run with the uninterrupted run's parameters and metrics."""
+    run_dir, records = tiny_run
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5")
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.train_grpo", "--preset", "tiny", "--out", str(tmp_path)],
+                            cwd=Path(__file__).resolve().parents[1], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        started = time.monotonic()
+        while not any((tmp_path / "checkpoints").glob("*")) and proc.poll() is None:
+            assert time.monotonic() - started < 900, "no checkpoint after 15 minutes"
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    resumed = train.train(train.tiny(), tmp_path, resume=True)
+    assert [r["iteration"] for r in resumed][-1] == 1
+    lines = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [l["iteration"] for l in lines] == [0, 1]
+    for line, r in zip(lines, records):
+        assert line["mean_reward"] == pytest.approx(r["mean_reward"], rel=1e-5)
+    cfg = train.tiny()
+    step_a, tree_a, _ = final_trainable(run_dir, cfg)
+    step_b, tree_b, _ = final_trainable(tmp_path, cfg)
+    assert step_a == step_b == 1
+    for a, b in zip(jax.tree.leaves(tree_a), jax.tree.leaves(tree_b)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
 
 

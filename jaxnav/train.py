@@ -45,6 +45,7 @@ from jaxnav.runlog import (CentredBest, Checkpoints, DeadlineReached, MetricsLog
 from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
 
 SNAPSHOT_S = 60.0  # seconds between snapshots of a collection in progress; no iteration starts closer to a deadline
+_EXTREMES = {"ratio_min": np.min, "ratio_max": np.max, "adv_abs_max": np.max}
 PLOT_KEYS = ["mean_reward", "success_rate", "best_score", "loss", "approx_kl", "clip_fraction", "zero_spread_fraction"]
 
 
@@ -92,6 +93,13 @@ def tiny() -> TrainConfig:
 
 
 TRAIN_PRESETS = {"paper": paper, "paper-home": paper_home, "tiny": tiny}
+
+
+def update_metrics(history: list[dict]) -> dict[str, float]:
+    """An iteration's per-minibatch update metrics (a list of chunks, each key [n]) as scalars: the
+    extremes (ratio_min, ratio_max, adv_abs_max) by their extreme, the rest by the mean; ``finite`` dropped."""
+    merged = {k: np.concatenate([np.atleast_1d(h[k]) for h in history]) for k in history[0] if k != "finite"}
+    return {k: float(_EXTREMES.get(k, np.mean)(v)) for k, v in merged.items()}
 
 
 class TrainingDiverged(RuntimeError):
@@ -266,8 +274,7 @@ class Trainer:
                 best.add(self._score(eval_groups, keys["score"]), jax.device_get(_trainable_tree(self.state)))
                 bar.update(len(chunk))
         self.best_tree = best.finish()
-        merged = {k: np.concatenate([np.atleast_1d(h[k]) for h in history]) for k in history[0]}
-        return {k: float(np.mean(v)) for k, v in merged.items() if k != "finite"} | {
+        return update_metrics(history) | {
             "start_score": start_score, "scores": best.scores[1:], "best_score": best.best,
             "best_at": best.best_index, "update_time_s": time.perf_counter() - t0,
             "buffer_groups": len(self.buffer), "minibatches": total,

@@ -216,6 +216,14 @@ def test_a_nan_in_a_later_iteration_leaves_the_best_checkpoint_as_it_was(tiny_ru
     assert [line["iteration"] for line in lines] == [0, 1]
 
 
+def test_update_metrics_keep_the_extremes_of_all_minibatches():
+    history = [{"loss": np.array([1.0, 3.0]), "ratio_min": np.array([0.9, 0.7]), "ratio_max": np.array([1.1, 1.3]),
+                "adv_abs_max": np.array([2.0, 1.0]), "finite": np.array([True, True])},
+               {"loss": np.array([5.0]), "ratio_min": np.array([0.8]), "ratio_max": np.array([1.2]),
+                "adv_abs_max": np.array([4.0]), "finite": np.array([True])}]
+    assert train.update_metrics(history) == {"loss": 3.0, "ratio_min": 0.7, "ratio_max": 1.3, "adv_abs_max": 4.0}
+
+
 def test_dry_run_counts_trainable_parameters(capsys):
     from experiments.train_grpo import main
     assert main(["--preset", "paper", "--dry-run"]) == 0

@@ -22,7 +22,7 @@ import numpy as np
 from flax import struct
 
 from jaxnav.config import PolicyConfig
-from jaxnav.sampler import Observation, Samples, draw_noise, sample
+from jaxnav.sampler import Observation, Samples, check_finite, draw_noise, sample
 
 
 @dataclass(frozen=True)
@@ -258,11 +258,13 @@ class Agent:
              reset_mask=None) -> tuple[AgentState, jnp.ndarray, Samples]:
         """rgb [B, H, W, 3], depth [B, H, W(, 1)] metres, goal [B, 2 | 3] -> (state, chosen [B, T, 3], samples).
 
-        ``reset_mask`` [B] empties those envs' queues first (NavDP's ``reset_env``).
+        ``reset_mask`` [B] empties those envs' queues first (NavDP's ``reset_env``). A NaN or inf
+        in ``rgb`` or ``goal`` is a ValueError naming the envs (non-finite depth is NavDP's 0).
         """
         if (self.config.image_size, self.config.memory_size) != (cfg.image_size, cfg.memory_size):
             raise ValueError("AgentConfig image_size/memory_size must match the PolicyConfig's "
                              "(use AgentConfig.for_policy)")
+        check_finite(rgb=rgb, goal=goal)
         return _step(self, params, cfg, state, rgb, depth, goal, key, reset_mask)
 
 

@@ -4,14 +4,20 @@ The content goes to a temporary ``PATH.<unique>.tmp`` of its own (two writers of
 one), is flushed and fsynced, renamed onto ``PATH``, and the directory is fsynced so that the rename
 itself survives a crash; of two concurrent writers the last rename wins, whole. Readers that scan a
 directory skip or delete the ``.tmp`` leftovers of a writer that died.
+
+`directory_lock` keeps a second process out of a directory that a run writes (a trainer, a
+collection): the kernel drops the lock when its holder exits, however it dies, so a killed run
+never leaves a stale lock for its resume to trip over.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import secrets
 from pathlib import Path
-from typing import BinaryIO, Callable
+from typing import BinaryIO, Callable, Iterator
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -44,3 +50,33 @@ def atomic_write_text(path, text: str) -> None:
 
 def atomic_write_json(path, obj, indent: int | None = 1) -> None:
     atomic_write_text(path, json.dumps(obj, indent=indent))
+
+
+class DirectoryBusy(RuntimeError):
+    """Another process holds the directory's lock."""
+
+
+@contextlib.contextmanager
+def directory_lock(directory, what: str = "run") -> Iterator[Path]:
+    """Hold an exclusive lock on ``directory`` (created if missing) for the ``with`` body; raise
+    `DirectoryBusy` at once, naming the holder's pid, if another process holds it."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / ".lock"
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            raise DirectoryBusy(f"{directory} is in use by another {what} (pid {holder}); wait for it to "
+                                "finish or stop it before starting or resuming one there") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        try:
+            yield directory
+        finally:
+            f.truncate(0)
+            fcntl.flock(f, fcntl.LOCK_UN)

@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxnav import evaluate, train
 from jaxnav.collect import summarize
-from jaxnav.fileio import atomic_write_json, atomic_write_text
+from jaxnav.fileio import atomic_write_json, atomic_write_text, directory_lock
 from jaxnav.runlog import Checkpoints, policy_digest
 
 SEEDS = (1234, 42, 10)
@@ -194,8 +194,14 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None,
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``) or
     ``max_jobs`` have completed; returns the jobs completed. An evaluation starts only if its estimate (`eval_estimate`, from
     ``results/jobs.jsonl``) would end in time; a GRPO run stops at the deadline (mid-iteration:
-    `train.Trainer.run`) and ends the call when it does (its evaluations need it)."""
-    log = Path(results) / "jobs.jsonl"
+    `train.Trainer.run`) and ends the call when it does (its evaluations need it). ``results``
+    is locked meanwhile, so a second call there is refused (`DirectoryBusy`)."""
+    with directory_lock(results, "main-result run"):
+        return _run_pending(p, Path(results), Path(runs), deadline, max_jobs)
+
+
+def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None, max_jobs: int | None) -> list[Job]:
+    log = results / "jobs.jsonl"
     completed = []
     for job in jobs(p):
         if done(p, job, results, runs):
@@ -206,10 +212,10 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None,
         if deadline is not None and time.monotonic() + need > deadline:
             print(f"-- stopping before: {job} (too little time left)", flush=True)
             break
-        why = stale(p, job, Path(results)) if job.kind == "eval" else "not run"
+        why = stale(p, job, results) if job.kind == "eval" else "not run"
         print(f"-- {job}" + ("" if why == "not run" else f" (again: the results there were {why})"), flush=True)
         t0 = time.monotonic()
-        run_job(p, job, Path(results), Path(runs), deadline)
+        run_job(p, job, results, runs, deadline)
         log.parent.mkdir(parents=True, exist_ok=True)
         with log.open("a") as f:
             f.write(json.dumps({"job": str(job), **dataclasses.asdict(job), "seconds": round(time.monotonic() - t0, 1),

@@ -40,7 +40,7 @@ from jaxnav import diffusion, sampler
 from jaxnav.collect import policy_inputs
 from jaxnav.config import PolicyConfig, policy_from_dict, to_dict
 from jaxnav.envs import env_scenes, load_scene
-from jaxnav.fileio import atomic_write, atomic_write_json
+from jaxnav.fileio import atomic_write, atomic_write_json, directory_lock
 from jaxnav.model.navdp import NavDP, init_params
 from jaxnav.runlog import Checkpoints, MetricsLog, plot_metrics
 from mjx_envs import expert, task, wrappers
@@ -169,10 +169,16 @@ def collect_expert(specs, n_envs: int, ticks: int, out_dir, *, image_size: int =
     the same stream unless there are more copies than episodes. After every shard the loop's
     state goes to ``progress.npz``: a killed collection, called again with the same settings,
     goes on from its last shard and writes what an uninterrupted one would. Returns {"samples",
-    "shards", "restarts", ...}.
+    "shards", "restarts", ...}. ``out_dir`` is locked meanwhile (`directory_lock`).
     """
-    specs = tuple(specs)
-    out_dir = Path(out_dir)
+    with directory_lock(out_dir, "expert collection"):
+        return _collect_expert(tuple(specs), n_envs, ticks, Path(out_dir), image_size=image_size, memory=memory,
+                               episodes_per_scene=episodes_per_scene, max_time=max_time,
+                               shard_ticks=shard_ticks, seed=seed)
+
+
+def _collect_expert(specs: tuple, n_envs: int, ticks: int, out_dir: Path, *, image_size: int, memory: int,
+                    episodes_per_scene: int, max_time: float, shard_ticks: int, seed: int) -> dict:
     if (out_dir / "collect.json").exists():
         raise FileExistsError(f"{out_dir} already holds a finished collection; collect into another directory")
     settings = {"specs": list(specs), "n_envs": n_envs, "ticks": ticks, "image_size": image_size, "memory": memory,
@@ -480,11 +486,15 @@ def pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir, resume:
 
     With ``time_limit_s`` the loop stops once that many seconds have passed since this call
     began, data loading and compilation included (checkpointing the step it reached), so a run
-    can span time-limited device calls with ``resume=True``.
+    can span time-limited device calls with ``resume=True``. ``run_dir`` is locked meanwhile.
     """
     deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    with directory_lock(run_dir, "pretraining run"):
+        return _pretrain(cfg, pcfg, data_dir, Path(run_dir), resume, params, deadline)
+
+
+def _pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir: Path, resume: bool, params,
+              deadline: float | None) -> PretrainState:
     t0 = time.perf_counter()
     data, grids = load_dataset(data_dir)
     tqdm.write(f"loaded {len(data['scene'])} samples from {data_dir} in {time.perf_counter() - t0:.1f} s")

@@ -14,6 +14,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxnav import diffusion
@@ -116,6 +117,21 @@ def check_observation(obs: Observation, cfg: PolicyConfig, task: str, noise: Noi
         if have != shape:
             raise ValueError(f"{name} has shape {have}, expected {shape} for task {task!r} with this policy config "
                              f"(batch {b}, image {s}, memory {m})")
+
+
+def check_finite(**arrays) -> None:
+    """ValueError naming the first array [B, ...] that holds NaN or inf, and its bad batch rows.
+
+    Host-side (one device sync), for inputs before they enter a jitted program, which cannot
+    raise on values: `sample` given a NaN goal returns NaN trajectories. `jaxnav.agent.Agent`
+    checks its camera frames and goals with it (depth is exempt: NavDP zeroes non-finite depth).
+    """
+    for name, x in arrays.items():
+        bad = ~jnp.isfinite(jnp.asarray(x)).reshape(x.shape[0], -1).all(axis=1)
+        if bool(bad.any()):
+            rows = np.flatnonzero(np.asarray(bad))
+            raise ValueError(f"{name} holds NaN or inf at batch rows {rows[:10].tolist()}"
+                             + (f" and {len(rows) - 10} more" if len(rows) > 10 else ""))
 
 
 def encode(params, cfg: PolicyConfig, obs: Observation, task: str, precision: str = "float32"):

@@ -38,7 +38,7 @@ from jaxnav.buffer import GroupBuffer
 from jaxnav.collect import (Collector, CollectConfig, NonFiniteRewards, SnapshotMismatch, clear_progress,
                             load_progress, save_progress)
 from jaxnav.config import PolicyConfig, policy_preset, to_dict
-from jaxnav.fileio import atomic_write_json
+from jaxnav.fileio import atomic_write_json, directory_lock
 from jaxnav.grpo import GRPOConfig
 from jaxnav.runlog import (CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics,
                            policy_digest)
@@ -406,7 +406,19 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
           deadline: float | None = None) -> list[dict]:
     """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run
     (with ``deadline``, see `Trainer.run`). A resumed run starts from its own policy unless
-    ``policy`` is given, which must hold the same parameters (`check_resumable`)."""
+    ``policy`` is given, which must hold the same parameters (`check_resumable`). The run
+    directory is locked meanwhile: a second trainer there is refused (`DirectoryBusy`)."""
+    with directory_lock(run_dir, "training run"):
+        trainer = _trainer(cfg, run_dir, policy, resume)
+        try:
+            if resume and not trainer.resume():
+                tqdm.write(f"nothing to resume in {run_dir}: starting fresh")
+            return trainer.run(deadline)
+        finally:
+            trainer.close()
+
+
+def _trainer(cfg: TrainConfig, run_dir, policy: str | None, resume: bool) -> Trainer:
     run = _resumable_run(run_dir) if resume else None
     if not resume and _holds_a_run(run_dir):
         raise FileExistsError(f"{run_dir} already holds a run (checkpoints, a collection snapshot or metrics): "
@@ -416,13 +428,7 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
     pcfg, params, source = initial_policy(cfg, policy)
     if run is not None:
         check_resumable(run, cfg, source, params, run_dir)
-    trainer = Trainer(cfg, run_dir, params, pcfg, source)
-    try:
-        if resume and not trainer.resume():
-            tqdm.write(f"nothing to resume in {run_dir}: starting fresh")
-        return trainer.run(deadline)
-    finally:
-        trainer.close()
+    return Trainer(cfg, run_dir, params, pcfg, source)
 
 
 def _holds_a_run(run_dir) -> bool:

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnav import agent
+from jaxnav import agent, sampler
 from jaxnav.agent import Agent, AgentConfig
 from jaxnav.config import tiny
 from jaxnav.model.navdp import init_params
@@ -165,3 +165,20 @@ def test_agent_step_on_tiny_policy():
     np.testing.assert_allclose(state.frames[:, 0], agent.process_rgb(rgb, bot.config), atol=1e-7)
     with pytest.raises(ValueError):
         Agent().step(params, cfg, state, rgb, depth, goal, jax.random.key(1))
+    bad_goal = goal.copy()
+    bad_goal[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"goal holds NaN or inf at batch rows \[1\]"):
+        bot.step(params, cfg, state, rgb, depth, bad_goal, jax.random.key(3))
+    bad_rgb = rgb.astype(np.float32)
+    bad_rgb[0, 3, 4, 1] = np.inf
+    with pytest.raises(ValueError, match=r"rgb holds NaN or inf at batch rows \[0\]"):
+        bot.step(params, cfg, state, bad_rgb, depth, goal, jax.random.key(3))
+
+
+def test_check_finite_names_the_array_and_its_rows():
+    ok = np.zeros((12, 3), np.float32)
+    sampler.check_finite(goal=ok, rgb=np.zeros((12, 4, 4, 3), np.uint8))  # integers are always finite
+    bad = ok.copy()
+    bad[[0, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11], 1] = np.nan
+    with pytest.raises(ValueError, match=r"^goal holds NaN or inf at batch rows \[0, 2, 3, 4, 5, 6, 7, 8, 9, 10\] and 1 more$"):
+        sampler.check_finite(images=ok, goal=bad)

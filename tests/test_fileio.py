@@ -1,8 +1,10 @@
 import json
+import os
+import signal
 
 import pytest
 
-from jaxnav.fileio import atomic_write, atomic_write_json, atomic_write_text
+from jaxnav.fileio import DirectoryBusy, atomic_write, atomic_write_json, atomic_write_text, directory_lock
 
 
 def test_a_writer_that_dies_leaves_the_old_file_and_no_temporary(tmp_path):
@@ -39,3 +41,20 @@ def test_two_writers_of_one_path_do_not_share_a_temporary(tmp_path):
     atomic_write(path, first)
     assert json.loads(path.read_text()) == {"writer": 1}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]
+
+
+def test_a_locked_directory_refuses_a_second_process_and_names_the_holder(tmp_path, lock_holder):
+    holder = lock_holder(tmp_path / "run")
+    with pytest.raises(DirectoryBusy, match=f"in use by another run \\(pid {holder.pid}\\)"):
+        with directory_lock(tmp_path / "run"):
+            pass
+
+
+def test_a_killed_holder_leaves_no_stale_lock(tmp_path, lock_holder):
+    holder = lock_holder(tmp_path)
+    os.kill(holder.pid, signal.SIGKILL)
+    holder.wait()
+    with directory_lock(tmp_path) as d:
+        assert d == tmp_path and (tmp_path / ".lock").read_text() == str(os.getpid())
+    with directory_lock(tmp_path):  # released on exit: the same process takes it again
+        pass

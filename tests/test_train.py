@@ -15,6 +15,7 @@ import pytest
 import jax
 
 from jaxnav import train
+from jaxnav.fileio import DirectoryBusy
 from jaxnav.runlog import Checkpoints
 
 
@@ -168,6 +169,18 @@ def test_a_fresh_start_refuses_a_directory_that_holds_a_run(tiny_run):
     with pytest.raises(FileExistsError, match="already holds a run"):
         train.train(train.tiny(), run_dir)
     assert {p: p.read_bytes() for p in before} == before  # nothing of the old run touched
+
+
+def test_a_run_directory_in_use_refuses_a_second_trainer(tiny_run, lock_holder):
+    """While another process holds the run directory, neither a resume nor a fresh start there
+    touches it; the error names the holder."""
+    run_dir, _ = tiny_run
+    before = {p: p.read_bytes() for p in (run_dir / "run.json", run_dir / "metrics.jsonl")}
+    holder = lock_holder(run_dir)
+    for resume in (True, False):
+        with pytest.raises(DirectoryBusy, match=f"another training run \\(pid {holder.pid}\\)"):
+            train.train(train.tiny(), run_dir, resume=resume)
+    assert {p: p.read_bytes() for p in before} == before
 
 
 def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):

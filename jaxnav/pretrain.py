@@ -502,7 +502,7 @@ def _pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir: Path, 
     state = create_state(init_params(cfg, key) if params is None else params, pcfg)
     if resume:
         check_resumable(run_dir, cfg, pcfg, len(data["scene"]))
-    ckpt, log = Checkpoints(run_dir), MetricsLog(run_dir)
+    ckpt, log = Checkpoints(run_dir), MetricsLog(run_dir, step_key="step")
     if resume and (restored := ckpt.restore(_tree(state))) is not None:
         tree = jax.device_get(restored[1])  # host arrays: the step program is the same as a fresh run's
         state = PretrainState(jnp.int32(tree["step"]), tree["params"], tree["opt_state"])
@@ -523,7 +523,7 @@ def _pretrain(cfg: PolicyConfig, pcfg: PretrainConfig, data_dir, run_dir: Path, 
         last = i + 1 == pcfg.steps or (deadline is not None and time.monotonic() > deadline)
         if (i + 1) % pcfg.log_every == 0 or last:
             log.write({"step": i + 1, "elapsed_s": round(elapsed0 + time.perf_counter() - t0, 1)}
-                      | {k: float(v) for k, v in jax.device_get(metrics).items()}, i + 1)
+                      | {k: float(v) for k, v in jax.device_get(metrics).items()})
         if (i + 1) % pcfg.ckpt_every == 0 or last:
             ckpt.save(i + 1, _tree(state), {"step": i + 1, "policy_config": to_dict(cfg)})
             plot_metrics(log.read(), PLOT_KEYS, run_dir / "loss.png", x="step")

@@ -5,6 +5,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import warnings
 from collections import deque
 from pathlib import Path
@@ -20,31 +21,42 @@ class DeadlineReached(Exception):
 
 
 class MetricsLog:
-    """Appends one JSON object per record to ``metrics.jsonl`` and mirrors scalars to TensorBoard."""
+    """Appends one JSON object per record to ``metrics.jsonl`` (fsynced) and mirrors its scalars to
+    TensorBoard at step ``record[step_key]``. tensorboardX writes from a background thread (on
+    disk within ``FLUSH_S``, all of it at `close`), so a kill can cost the mirror its last
+    records; ``metrics.jsonl`` is the record, and `truncate` (every resume) rebuilds the mirror
+    from it."""
 
-    def __init__(self, run_dir, name: str = "metrics.jsonl", tensorboard: bool = True):
+    FLUSH_S = 5
+
+    def __init__(self, run_dir, name: str = "metrics.jsonl", tensorboard: bool = True, step_key: str = "iteration"):
         self.path = Path(run_dir) / name
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tb = None
+        self.step_key, self.tb_dir, self._tb = step_key, Path(run_dir) / "tb", None
         if tensorboard:
             try:
                 from tensorboardX import SummaryWriter
             except ImportError:  # metrics.jsonl stays the record; TensorBoard is a mirror
                 warnings.warn("tensorboardX is not installed: no TensorBoard logs (metrics.jsonl is written)")
             else:
-                self._tb = SummaryWriter(str(Path(run_dir) / "tb"))
+                self._writer = SummaryWriter
+                self._tb = SummaryWriter(str(self.tb_dir), flush_secs=self.FLUSH_S)
 
-    def write(self, record: dict, step: int) -> None:
+    def write(self, record: dict) -> None:
         record = plain_record(record)
         with self.path.open("a") as f:
             f.write(json.dumps(record) + "\n")
             f.flush()
             os.fsync(f.fileno())
-        if self._tb is not None:
+        self._mirror([record])
+
+    def _mirror(self, records: list[dict]) -> None:
+        if self._tb is None:
+            return
+        for record in records:
             for k, v in record.items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    self._tb.add_scalar(k, v, step)
-            self._tb.flush()
+                if k != self.step_key and isinstance(v, (int, float)) and not isinstance(v, bool):
+                    self._tb.add_scalar(k, v, record[self.step_key])
 
     def read(self) -> list[dict]:
         """The complete records (a last line cut short by a killed write is skipped)."""
@@ -57,9 +69,15 @@ class MetricsLog:
         return out
 
     def truncate(self, keep) -> None:
-        """Keep only the records for which ``keep(record)`` holds (used when resuming)."""
+        """Keep only the records for which ``keep(record)`` holds (used when resuming); the
+        TensorBoard mirror is rewritten to match."""
         kept = [r for r in self.read() if keep(r)]
         atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
+        if self._tb is not None:  # the mirror anew: exactly the kept records, none missing
+            self._tb.close()
+            shutil.rmtree(self.tb_dir, ignore_errors=True)
+            self._tb = self._writer(str(self.tb_dir), flush_secs=self.FLUSH_S)
+            self._mirror(kept)
 
     def close(self) -> None:
         if self._tb is not None:

@@ -184,7 +184,7 @@ class Trainer:
         self.start = it + 1
         self.log.truncate(lambda r: r.get("iteration", -1) <= it)
         if "record" in meta and not any(r.get("iteration") == it for r in self.log.read()):
-            self.log.write(meta["record"], it)  # killed after the checkpoint, before the log line
+            self.log.write(meta["record"])  # killed after the checkpoint, before the log line
 
     def _set_state(self, tree) -> None:
         self.state = replicate(self.state.replace(**tree), data_mesh())
@@ -295,7 +295,7 @@ class Trainer:
                 "record": plain_record(record)}
         self.ckpt.save(it, self.best_tree, meta)
         self.ckpt.save_best(it, self.best_tree, meta)
-        self.log.write(record, it)
+        self.log.write(record)
         clear_progress(self.progress_dir)
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record

@@ -3,6 +3,7 @@
     python -m benchmarks.eval_tick                                   # shipped navdp_small, seen split, bf16
     python -m benchmarks.eval_tick --policy random:tiny:0 --scenes cluttered-easy:0 --episodes 2 --ticks 2  # smoke
     python -m benchmarks.eval_tick --trace $OUT/trace     # + a profiler trace of 2 whole ticks (Perfetto JSON)
+    python -m benchmarks.eval_tick --precisions bf16,bf16-cudnn   # + cuDNN fused attention, same run (GPU)
 
 Builds the envs of an evaluation split (or of given scene specs) exactly as ``jaxnav.evaluate`` does (one env per
 episode, ``episodes`` per scene), then times, each compiled alone and run ``ticks`` times:
@@ -91,11 +92,18 @@ def main(argv=None):
     ap.add_argument("--ticks", type=int, default=10)
     ap.add_argument("--trace", help="directory for a profiler trace of two whole ticks (first precision)")
     args = ap.parse_args(argv)
+    unknown = sorted(set(args.precisions.split(",")) - set(sampler.PRECISIONS))
+    if unknown:
+        ap.error(f"unknown precision(s) {unknown}: choose from {sorted(sampler.PRECISIONS)}")
     policy = args.policy or str(pretrained.path("navdp_small"))
     print("| envs | precision | part | first call s | ms / tick | env ticks/s | device |")
     print("|---|---|---|---|---|---|---|")
     for i, precision in enumerate(args.precisions.split(",")):
-        r = bench(policy, args.scenes, args.episodes, precision, args.ticks, args.trace if i == 0 else None)
+        try:  # an experimental mode (bf16-cudnn) that fails leaves the other rows standing
+            r = bench(policy, args.scenes, args.episodes, precision, args.ticks, args.trace if i == 0 else None)
+        except Exception as e:  # noqa: BLE001 - reported in the table, the run goes on
+            print(f"| - | {precision} | failed: {type(e).__name__}: {str(e)[:300]} | | | | |", flush=True)
+            continue
         for part in ("tick", "sampler", "env step"):
             first, median = r[part]
             print(f"| {r['envs']} | {precision} | {part} | {first:.1f} | {1e3 * median:.1f} | "

@@ -117,7 +117,11 @@ def bench_jax(cfg, params_by_precision, b, g, reps, unroll=1):
                                   unroll=unroll).trajectories.block_until_ready()
         stage(f"B={b} jax {precision}: compiling")
         t0 = time.perf_counter()
-        run()
+        try:  # an experimental mode (bf16-cudnn) that fails leaves the other rows standing
+            run()
+        except Exception as e:  # noqa: BLE001 - reported, the run goes on
+            print(f"  B={b} jax {precision}: failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            continue
         compile_s = time.perf_counter() - t0
         rows[precision] = median_time(run, reps, warmup=1)
         print(f"  B={b} jax {precision}: first call (compile) {compile_s:.1f} s, median {rows[precision] * 1e3:.2f} ms",
@@ -136,7 +140,10 @@ def fast_mode_error(cfg, params_by_precision, b, g):
     for precision, params in params_by_precision.items():
         if precision == "float32":
             continue
-        got = sampler.sample(params, cfg, obs, noise, precision=precision)
+        try:
+            got = sampler.sample(params, cfg, obs, noise, precision=precision)
+        except Exception:  # noqa: BLE001 - its failure was reported with the timings
+            continue
         out[precision] = (float(jnp.max(jnp.abs(got.trajectories - ref.trajectories))),
                           float(jnp.max(jnp.abs(got.critic - ref.critic)) / jnp.max(jnp.abs(ref.critic))))
     return out

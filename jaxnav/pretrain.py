@@ -433,7 +433,7 @@ def make_train_step(cfg: PolicyConfig, pcfg: PretrainConfig, grids: dict):
 
     @jax.jit
     def jitted(state: PretrainState, batch: dict, key, g):
-        with jax.default_matmul_precision(sampler.PRECISIONS[pcfg.precision][1]):
+        with sampler.precision_scope(pcfg.precision):
             grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batch, key, g)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)

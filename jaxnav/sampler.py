@@ -19,11 +19,13 @@ from flax import struct
 
 from jaxnav import diffusion
 from jaxnav.config import PolicyConfig
+from jaxnav.model.layers import attention_kernel
 from jaxnav.model.navdp import NavDP
 
 TASKS = ("pointgoal", "imagegoal", "pixelgoal", "nogoal")
 PRECISIONS = {"float32": (jnp.float32, "highest"), "tf32": (jnp.float32, "tensorfloat32"),
-              "bf16": (jnp.bfloat16, "default")}
+              "bf16": (jnp.bfloat16, "default"), "bf16-cudnn": (jnp.bfloat16, "default")}
+ATTENTION = {"bf16-cudnn": "cudnn"}  # precisions with a fused attention kernel (the rest: einsum)
 SHORT_TRAJECTORY_M = 0.5  # point/image/pixel goal: shorter candidates keep only their third channel
 NOGOAL_SHORT_M = 1.0  # no goal: shorter candidates are penalised before the pick
 NOGOAL_PENALTY = 10.0
@@ -76,8 +78,16 @@ def _precision_setting(precision: str) -> tuple:
 
 @contextlib.contextmanager
 def precision_scope(precision: str):
-    """The matmul precision of ``precision`` for the computations traced inside."""
-    with jax.default_matmul_precision(_precision_setting(precision)[1]):
+    """The matmul precision and attention kernel of ``precision`` for the computations traced inside.
+
+    ``bf16-cudnn`` is ``bf16`` with cuDNN's fused attention (`layers.attention_kernel`); it needs a GPU.
+    """
+    matmul = _precision_setting(precision)[1]
+    kernel = ATTENTION.get(precision, "einsum")
+    if kernel == "cudnn" and jax.default_backend() != "gpu":
+        raise ValueError(f"precision {precision!r} needs a GPU (cuDNN fused attention); "
+                         f"this backend is {jax.default_backend()!r}: use 'bf16'")
+    with jax.default_matmul_precision(matmul), attention_kernel(kernel):
         yield
 
 

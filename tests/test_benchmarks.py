@@ -1,12 +1,17 @@
 """The sampling benchmark's CLI on a tiny preset (a smoke run of its code paths, not a timing)."""
+import pytest
+
 from benchmarks import sampling
 
 
 def test_sampling_benchmark_runs_a_fast_mode_alone(capsys):
     sampling.main(["--preset", "tiny", "--batches", "1", "--samples", "2", "--reps", "1",
-                   "--precisions", "bf16", "--torch-batches", ""])
+                   "--precisions", "bf16,bf16-cudnn", "--torch-batches", ""])
     out = capsys.readouterr().out
     assert "| 1 | jax | bf16 |" in out and "vs float32" not in out  # no float32 run: no error line
+    # the GPU-only fused-attention mode fails here, reported, and leaves the bf16 row standing
+    assert "B=1 jax bf16-cudnn: failed: ValueError: precision 'bf16-cudnn' needs a GPU" in out
+    assert "| 1 | jax | bf16-cudnn |" not in out
 
 
 def test_sampling_benchmark_reports_fast_mode_error_against_float32(capsys):
@@ -43,10 +48,19 @@ def test_a_pytorch_baseline_on_another_device_is_not_reported(capsys, monkeypatc
 def test_eval_tick_benchmark_times_the_tick_and_its_parts(capsys):
     from benchmarks import eval_tick
     eval_tick.main(["--policy", "random:tiny:0", "--scenes", "cluttered-easy:0", "--episodes", "2", "--ticks", "1",
-                    "--precisions", "float32"])
-    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 2 |")]
+                    "--precisions", "float32,bf16-cudnn"])
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| 2 |")]
     assert [r.split(" | ")[2] for r in rows] == ["tick", "sampler", "env step"]
     assert all(float(r.split(" | ")[4]) > 0 for r in rows)
+    assert "| - | bf16-cudnn | failed: ValueError: precision 'bf16-cudnn' needs a GPU" in out  # CPU: no cuDNN
+
+
+def test_eval_tick_benchmark_refuses_an_unknown_precision_at_once(capsys):
+    from benchmarks import eval_tick
+    with pytest.raises(SystemExit):
+        eval_tick.main(["--precisions", "bf16,bf61"])
+    assert "unknown precision(s) ['bf61']" in capsys.readouterr().err
 
 
 def test_trace_summary_sums_device_events_by_name(tmp_path):

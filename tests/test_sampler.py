@@ -127,3 +127,55 @@ def test_observations_of_the_wrong_shape_are_named(setup, field, shape, named):
         sampler.sample(params, CFG, bad, noise)
     with pytest.raises(ValueError, match="noise.init has shape"):
         sampler.sample(params, CFG, obs, sampler.draw_noise(jax.random.key(0), CFG, B + 1, G))
+
+
+def test_fused_attention_kernel_matches_the_einsum_one():
+    """``jax.nn.dot_product_attention`` (its XLA implementation: the CPU's stand-in for cuDNN's)
+    with shared keys/values broadcast over extra leading dims and the causal bias."""
+    from jaxnav.model.layers import attend, attention_kernel, causal_bias
+
+    kq, kk, kv = jax.random.split(jax.random.key(3), 3)
+    q = jax.random.normal(kq, (2, 3, 6, 4, 8))
+    k, v = jax.random.normal(kk, (2, 1, 6, 4, 8)), jax.random.normal(kv, (2, 1, 6, 4, 8))
+    for bias in (None, causal_bias(6)):
+        ref = attend(q, k, v, bias)
+        with attention_kernel("xla"):
+            out = jax.jit(lambda *a: attend(*a, bias=bias))(q, k, v)
+        np.testing.assert_allclose(out, ref, atol=2e-6, rtol=0)
+    with attention_kernel("xla"), pytest.raises(ValueError, match=r"bias of at most \[T, S\]"):
+        attend(q, k, v, jnp.zeros((4, 6, 6)))
+    with pytest.raises(ValueError, match="attention kernel must be one of"):
+        with attention_kernel("flash"):
+            pass
+
+
+def test_the_whole_sampler_traced_with_the_fused_kernel_gives_the_same_samples(setup, monkeypatch):
+    """Every attention of the policy (encoders, fusion former, decoder, critic) goes through the
+    kernel switch: the chain with the fused (XLA) kernel equals the default one."""
+    from jaxnav.model import layers
+    from jaxnav.model.layers import attention_kernel
+
+    params, obs, noise, out = setup
+    fused = layers._fused_attend
+    calls = []
+    monkeypatch.setattr(layers, "_fused_attend", lambda *a: calls.append(a[0].shape) or fused(*a))
+
+    def chain(params, obs, noise):
+        memory, goal = sampler.encode(params, CFG, obs, "pointgoal")
+        actions, _, static = sampler.denoise(params, CFG, memory, goal, noise)
+        return actions, sampler.score(params, CFG, actions, static)
+
+    with jax.default_matmul_precision("highest"), attention_kernel("xla"):
+        actions, critic = jax.jit(chain)(params, obs, noise)
+    # each traced once: two ViTs, the fusion former (self + cross), the decoder (self + cross) for noise and critic
+    attentions = 2 * CFG.vit.depth + 2 * CFG.former_depth + 2 * 2 * CFG.decoder_depth
+    assert len(calls) == attentions, calls
+    np.testing.assert_allclose(actions, out.actions, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(critic, out.critic, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.skipif(jax.default_backend() == "gpu", reason="the refusal is for backends without cuDNN")
+def test_the_cudnn_precision_is_refused_without_a_gpu(setup):
+    params, obs, noise, _ = setup
+    with pytest.raises(ValueError, match="'bf16-cudnn' needs a GPU"):
+        sampler.sample(params, CFG, obs, noise, precision="bf16-cudnn")

@@ -6,7 +6,9 @@ the transposed torch ``weight``).
 """
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+import contextvars
+from typing import Any, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -21,12 +23,34 @@ def layer_norm(eps: float, name: str | None = None) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=eps, use_fast_variance=False, name=name)
 
 
+ATTENTION_KERNELS = ("einsum", "xla", "cudnn")
+_KERNEL = contextvars.ContextVar("jaxnav_attention_kernel", default="einsum")
+
+
+@contextlib.contextmanager
+def attention_kernel(kernel: str) -> Iterator[None]:
+    """The kernel `attend` traces inside: ``einsum`` (default: float32 logits and softmax) or
+    ``jax.nn.dot_product_attention``'s ``xla`` or ``cudnn`` (fused; bf16 on a GPU only).
+    Read at trace time: a jitted caller must be keyed on it (`jaxnav.sampler` keys it on the
+    precision name)."""
+    if kernel not in ATTENTION_KERNELS:
+        raise ValueError(f"attention kernel must be one of {ATTENTION_KERNELS}, got {kernel!r}")
+    token = _KERNEL.set(kernel)
+    try:
+        yield
+    finally:
+        _KERNEL.reset(token)
+
+
 def attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray, bias: jnp.ndarray | None = None) -> jnp.ndarray:
     """Scaled dot-product attention.
 
     q: [..., T, H, hd], k/v: [..., S, H, hd], bias: broadcastable to [..., H, T, S].
-    Logits and softmax are computed in float32. Returns [..., T, H, hd].
+    Logits and softmax are computed in float32 (with the default ``einsum`` kernel, see
+    `attention_kernel`). Returns [..., T, H, hd].
     """
+    if _KERNEL.get() != "einsum":
+        return _fused_attend(q, k, v, bias, _KERNEL.get())
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("...thd,...shd->...hts", q * jnp.asarray(scale, q.dtype), k,
                         preferred_element_type=jnp.float32)
@@ -34,6 +58,20 @@ def attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray, bias: jnp.ndarray | N
         logits = logits + bias
     weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     return jnp.einsum("...hts,...shd->...thd", weights, v)
+
+
+def _fused_attend(q, k, v, bias, implementation: str) -> jnp.ndarray:
+    """`attend` through ``jax.nn.dot_product_attention``: leading dims flattened to one batch
+    (k/v broadcast to q's), a bias of at most [T, S] shared by every batch row and head."""
+    if bias is not None and bias.ndim > 2:
+        raise ValueError(f"the fused attention kernels take a bias of at most [T, S], got shape {bias.shape}")
+    lead = q.shape[:-3]
+    k, v = (jnp.broadcast_to(x, lead + x.shape[-3:]) for x in (k, v))
+    flat = lambda x: x.reshape((-1,) + x.shape[-3:])
+    if bias is not None:
+        bias = jnp.broadcast_to(bias, (1, 1, q.shape[-3], k.shape[-3])).astype(q.dtype)
+    out = jax.nn.dot_product_attention(flat(q), flat(k), flat(v), bias=bias, implementation=implementation)
+    return out.reshape(q.shape)
 
 
 class PositionEmbedding(nn.Module):

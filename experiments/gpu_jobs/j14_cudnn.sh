@@ -1,0 +1,5 @@
+source experiments/gpu_jobs/env.sh
+# the fused-attention experiment: the 504-env evaluation tick in bf16 and in bf16-cudnn, same call
+( timeout 420 python -m benchmarks.eval_tick --precisions bf16,bf16-cudnn --ticks 3
+  timeout 120 python -m benchmarks.sampling --batches 1,32 --precisions bf16,bf16-cudnn --torch-batches "" --reps 5
+) 2>&1 | tee $OUT/cudnn.log | grep -v -i warp

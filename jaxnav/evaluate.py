@@ -6,12 +6,15 @@ episode generator: at least 500 per split (8 x 63 seen, 4 x 125 unseen).
 
 Every (scene, episode) runs once per seed in a batch of envs without auto-reset; the seed
 changes the policy's sampling noise. The executed candidate follows NavDP's rule (highest
-critic, with the stop rule of NavDP's evaluation).
+critic, with the stop rule of NavDP's evaluation). With ``EvalConfig.chunk_envs`` a seed's envs
+run in parts, each saved as it ends, so that an evaluation spans calls (`evaluate`); env i's
+reset and noise are the same in whichever part it runs.
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -62,6 +65,7 @@ class EvalConfig:
     pictures: int = 2  # episodes drawn as trajectory bundles
     precision: str = "float32"
     min_batch: int = 32  # smallest batch the running episodes are packed into as others end (see run_episodes)
+    chunk_envs: int | None = None  # envs per resumable part of a seed's evaluation (None: all at once)
 
 
 def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env, n: int):
@@ -94,7 +98,7 @@ def _candidate_rewards(actions, obs):
 def _setup(policy_cfg: PolicyConfig, specs: tuple[str, ...], cfg: EvalConfig):
     """Envs (one per episode), their scenes and episodes, and the jitted reset and policy step
     (shared by configs that differ only in what the step does not use)."""
-    return _cached_setup(policy_cfg, specs, dataclasses.replace(cfg, pictures=0, min_batch=0))
+    return _cached_setup(policy_cfg, specs, dataclasses.replace(cfg, pictures=0, min_batch=0, chunk_envs=None))
 
 
 @functools.lru_cache(maxsize=8)
@@ -132,19 +136,19 @@ class _Packer:
     them; each smaller batch's program is compiled in the background from the start. Done envs fill
     the spare slots (a done env's step leaves it unchanged)."""
 
-    def __init__(self, step, params, states, key, sizes):
-        self.step, self.full, self.idx = step, states, np.arange(sizes[0])
+    def __init__(self, step, params, states, key, sizes, offset: int = 0):
+        self.step, self.full, self.idx, self.offset = step, states, np.arange(sizes[0]), offset
         self.live, self.sizes = states, sizes
         self.pool = ThreadPoolExecutor(max_workers=2)
         self.programs = {b: self.pool.submit(self._compile, params, states, key, b) for b in sizes[1:]}
 
     def _compile(self, params, states, key, b):
-        return self.step.lower(params, _gather(states, np.arange(b)), key, np.arange(b)).compile()
+        return self.step.lower(params, _gather(states, np.arange(b)), key, self.offset + np.arange(b)).compile()
 
     def __call__(self, params, key):
         b = len(self.idx)
         run = self.step if b == self.sizes[0] else self.programs[b].result()
-        self.live, samples = run(params, self.live, key, self.idx)
+        self.live, samples = run(params, self.live, key, self.offset + self.idx)
         return samples
 
     def repack(self, done: np.ndarray) -> None:
@@ -164,18 +168,26 @@ class _Packer:
         return _scatter(self.full, self.idx, self.live)
 
 
-def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed: int, out_dir=None):
-    """One episode per (scene, episode index); returns the per-episode records. As episodes end,
-    the rest run packed into smaller batches (``batch_sizes``; same noise per env, so the same
-    episodes up to floating-point effects of the batch size)."""
+def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed: int, out_dir=None,
+                 envs: range | None = None):
+    """One episode per (scene, episode index), or only those of the env indices ``envs`` (a
+    contiguous range of them); returns the per-episode records. As episodes end, the rest run
+    packed into smaller batches (``batch_sizes``; same noise per env, so the same episodes up to
+    floating-point effects of the batch size)."""
     n = len(specs) * cfg.episodes_per_scene
+    envs = range(n) if envs is None else envs
+    if envs.step != 1 or not 0 <= envs.start < envs.stop <= n:
+        raise ValueError(f"envs {envs} is not a contiguous, non-empty range of the {n} envs")
     pg, scenes, episodes, reset, step = _setup(policy_cfg, tuple(specs), cfg)
     k_reset, k_ticks = jax.random.split(jax.random.key(seed))
     device = jax.devices()[0]  # params and states committed alike: the step then compiles once
     params = jax.device_put(params, device)
-    states = jax.device_put(reset(jax.random.split(k_reset, n), scenes, episodes), device)
+    part = lambda tree: jax.tree.map(lambda x: x[envs.start:envs.stop], tree)
+    states = jax.device_put(reset(jax.random.split(k_reset, n)[envs.start:envs.stop], part(scenes), part(episodes)),
+                            device)
     max_ticks = int(round(cfg.max_episode_time / pg.cfg.tick))
-    packer = _Packer(step, params, states, jax.random.fold_in(k_ticks, 0), batch_sizes(n, cfg.min_batch))
+    packer = _Packer(step, params, states, jax.random.fold_in(k_ticks, 0), batch_sizes(len(envs), cfg.min_batch),
+                     envs.start)
     shots = []
     for t in tqdm(range(max_ticks), desc=f"eval seed {seed}", leave=False):
         obs = packer.live.obs
@@ -188,8 +200,8 @@ def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed:
         packer.repack(done)
     states = packer.result()
     m = jax.device_get(task.metrics(states, pg.cfg.tick))
-    records = [{"scene": specs[i // cfg.episodes_per_scene], "episode": i % cfg.episodes_per_scene, "seed": seed,
-                **{k: float(v[i]) for k, v in m.items()}, "done": bool(states.done[i])} for i in range(n)]
+    records = [{"scene": specs[e // cfg.episodes_per_scene], "episode": e % cfg.episodes_per_scene, "seed": seed,
+                **{k: float(v[i]) for k, v in m.items()}, "done": bool(states.done[i])} for i, e in enumerate(envs)]
     if out_dir is not None:
         draw_bundles(out_dir, seed, shots[:cfg.pictures])
     return records
@@ -259,24 +271,64 @@ def markdown(summary: dict, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, out_dir) -> dict:
+def chunks(n: int, size: int | None) -> list[range]:
+    """The env ranges a seed's ``n`` envs run in: parts of ``size`` (the last one shorter), or one."""
+    size = size or n
+    return [range(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+def part_path(out_dir, seed: int, envs: range) -> Path:
+    return Path(out_dir) / "parts" / f"seed{seed}-envs{envs.start}-{envs.stop}.json"
+
+
+def part_seconds(out_dir) -> list[float]:
+    """Seconds each saved part of the evaluation in ``out_dir`` took."""
+    return [json.loads(f.read_text())["seconds"] for f in sorted(Path(out_dir).glob("parts/*.json"))]
+
+
+def _saved_part(path: Path, made_by: dict) -> dict | None:
+    """A saved part (``records``, ``seconds``), if it was made with the same settings and policy."""
+    if not path.exists():
+        return None
+    part = json.loads(path.read_text())
+    return part if part["made_by"] == made_by else None
+
+
+def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, out_dir,
+             deadline: float | None = None) -> dict | None:
     """Runs every seed, writes ``episodes.json``, ``summary.json`` and ``summary.md`` to ``out_dir``.
 
     The summary also records what made it: the settings (`settings`), the policy's digest, the
-    device and the wall time."""
+    device and the seconds its parts took. With ``cfg.chunk_envs`` each part is saved under
+    ``out_dir/parts`` as it ends and a later call reuses the parts made with the same settings
+    and policy; given ``deadline`` (``time.monotonic()``) no part starts that the slowest one of
+    this call says would overrun it, and the call then returns None (the evaluation unfinished)."""
     out_dir = Path(out_dir)
-    t0 = time.monotonic()
     for spec in specs:
         have = len(load_scene(spec, cfg.episodes_per_scene)[1])
         if have < cfg.episodes_per_scene:
             raise ValueError(f"scene {spec!r} has {have} episodes, fewer than the {cfg.episodes_per_scene} asked for")
     out_dir.mkdir(parents=True, exist_ok=True)
-    records = []
+    made_by = {**settings(specs, seeds, cfg), "policy_digest": policy_digest(params)}
+    records, seconds, slowest = [], 0.0, 0.0
     for seed in seeds:
-        records += run_episodes(params, policy_cfg, specs, cfg, seed, out_dir if cfg.pictures else None)
-    summary = {**aggregate(records), **settings(specs, seeds, cfg),
-               "policy_digest": policy_digest(params), "device": jax.devices()[0].device_kind,
-               "seconds": round(time.monotonic() - t0, 1)}
+        for envs in chunks(len(specs) * cfg.episodes_per_scene, cfg.chunk_envs):
+            path = part_path(out_dir, seed, envs)
+            saved = _saved_part(path, made_by) if cfg.chunk_envs else None
+            if saved is not None:
+                records, seconds = records + saved["records"], seconds + saved["seconds"]
+                continue
+            if deadline is not None and time.monotonic() + 1.1 * slowest > deadline:
+                return None
+            t0 = time.monotonic()
+            pictures = out_dir if cfg.pictures and envs.start == 0 else None
+            part = run_episodes(params, policy_cfg, specs, cfg, seed, pictures, envs)
+            took = round(time.monotonic() - t0, 1)
+            if cfg.chunk_envs:
+                path.parent.mkdir(exist_ok=True)
+                atomic_write_json(path, {"made_by": made_by, "seconds": took, "records": part})
+            records, seconds, slowest = records + part, seconds + took, max(slowest, took)
+    summary = {**aggregate(records), **made_by, "device": jax.devices()[0].device_kind, "seconds": round(seconds, 1)}
     atomic_write_json(out_dir / "episodes.json", records)
     atomic_write_text(out_dir / "summary.md", markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))
     atomic_write_json(out_dir / "summary.json", summary)  # last: its presence marks the evaluation done

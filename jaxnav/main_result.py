@@ -44,6 +44,7 @@ class Protocol:
     episodes: dict = field(default_factory=lambda: dict(evaluate.SPLIT_EPISODES))  # split -> episodes per scene
     max_episode_time: float = 120.0
     eval_precision: str = "bf16"  # the sampler's in evaluations (both policies alike); see experiments/RESULTS.md
+    eval_chunk_envs: int = 126  # envs per saved part of an evaluation: one fits a short device lease
     train_overrides: dict = field(default_factory=dict)  # `train.replace_nested` overrides of every preset
 
     def train_config(self, family: str, seed: int) -> train.TrainConfig:
@@ -53,7 +54,7 @@ class Protocol:
     def eval_config(self, split: str) -> evaluate.EvalConfig:
         return dataclasses.replace(evaluate.EvalConfig(), episodes_per_scene=self.episodes[split],
                                    max_episode_time=self.max_episode_time, pictures=0,
-                                   precision=self.eval_precision)
+                                   precision=self.eval_precision, chunk_envs=self.eval_chunk_envs)
 
 
 @dataclass(frozen=True)
@@ -177,23 +178,25 @@ def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | 
     source = p.policy if job.policy == "pretrained" else _fine_tuned_source(p, job, Path(results), rdir)
     pcfg, params = train._base_policy(source)
     evaluate.evaluate(params, pcfg, p.split_specs[job.split], [job.seed], p.eval_config(job.split),
-                      eval_dir(results, job))
+                      eval_dir(results, job), deadline)
 
 
 def eval_estimate(log: list[dict], job: Job) -> float:
-    """Seconds an evaluation is expected to take: 1.1 x the latest logged one of its family and
-    split (else of any), so that a change of the code's speed shows at once; 0 with none logged."""
-    evals = [r for r in log if r["kind"] == "eval" and r["done"]]
+    """Seconds the next part of an evaluation is expected to take: 1.1 x the slowest part of the
+    latest logged evaluation of its family and split (else of any; a record without parts counts
+    when done, as one part), so that a change of the code's speed shows at once; 0 with none logged."""
+    evals = [r for r in log if r["kind"] == "eval" and (r["done"] or r.get("slowest_part"))]
     same = [r for r in evals if (r.get("family"), r.get("split")) == (job.family, job.split)]
     latest = (same or evals)[-1:]
-    return 1.1 * latest[0]["seconds"] if latest else 0.0
+    return 1.1 * latest[0].get("slowest_part", latest[0]["seconds"]) if latest else 0.0
 
 
 def run_pending(p: Protocol, results, runs, deadline: float | None = None,
                 max_jobs: int | None = None) -> list[Job]:
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``) or
-    ``max_jobs`` have completed; returns the jobs completed. An evaluation starts only if its estimate (`eval_estimate`, from
-    ``results/jobs.jsonl``) would end in time; a GRPO run stops at the deadline (mid-iteration:
+    ``max_jobs`` have completed; returns the jobs completed. An evaluation runs in saved parts
+    (`evaluate.evaluate`): it starts, or goes on, only while its next part's estimate
+    (`eval_estimate`, from ``results/jobs.jsonl``) would end in time; a GRPO run stops at the deadline (mid-iteration:
     `train.Trainer.run`) and ends the call when it does (its evaluations need it). ``results``
     is locked meanwhile, so a second call there is refused (`DirectoryBusy`)."""
     with directory_lock(results, "main-result run"):
@@ -216,10 +219,12 @@ def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None,
         print(f"-- {job}" + ("" if why == "not run" else f" (again: the results there were {why})"), flush=True)
         t0 = time.monotonic()
         run_job(p, job, results, runs, deadline)
+        record = {"job": str(job), **dataclasses.asdict(job), "seconds": round(time.monotonic() - t0, 1),
+                  "done": done(p, job, results, runs)}
+        parts = evaluate.part_seconds(eval_dir(results, job)) if job.kind == "eval" else []
         log.parent.mkdir(parents=True, exist_ok=True)
         with log.open("a") as f:
-            f.write(json.dumps({"job": str(job), **dataclasses.asdict(job), "seconds": round(time.monotonic() - t0, 1),
-                                "done": done(p, job, results, runs)}) + "\n")
+            f.write(json.dumps({**record, **({"slowest_part": max(parts)} if parts else {})}) + "\n")
         if not done(p, job, results, runs):
             break
         completed.append(job)

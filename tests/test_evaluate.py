@@ -1,6 +1,7 @@
 """Evaluation on fixed episodes (tiny policy, very short episodes)."""
 import functools
 import json
+import time
 
 import jax
 import numpy as np
@@ -60,6 +61,43 @@ def test_packing_the_running_episodes_changes_no_episode(tmp_path, monkeypatch):
         assert a.keys() == b.keys()
         for k in a:
             assert a[k] == pytest.approx(b[k], abs=1e-4), k
+
+
+def test_an_evaluation_in_parts_resumes_after_the_saved_ones(tmp_path, monkeypatch):
+    """Parts of one env each give the episodes of one batch of both; a call reuses the parts saved
+    by the same settings and policy, runs the missing ones, and stops at its deadline."""
+    specs, params = ("cluttered-easy:0",), init_params(tiny(), jax.random.key(0))
+    cfg = evaluate.EvalConfig(episodes_per_scene=2, max_episode_time=1.0, pictures=0, chunk_envs=1)
+    whole = evaluate.run_episodes(params, tiny(), specs, evaluate.EvalConfig(episodes_per_scene=2, max_episode_time=1.0), 5)
+    summary = evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path)
+    parts = sorted(p.name for p in (tmp_path / "parts").glob("*.json"))
+    assert parts == ["seed5-envs0-1.json", "seed5-envs1-2.json"] and summary["episodes"] == 2
+    records = json.loads((tmp_path / "episodes.json").read_text())
+    for a, b in zip(records, whole, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert a[k] == pytest.approx(b[k], abs=1e-4), k  # batch-size effects only
+    assert summary["seconds"] == pytest.approx(sum(evaluate.part_seconds(tmp_path)))
+
+    ran = []
+    run = evaluate.run_episodes
+    monkeypatch.setattr(evaluate, "run_episodes", lambda *a: ran.append(a[-1]) or run(*a))
+    (tmp_path / "summary.json").unlink()
+    (tmp_path / "parts" / "seed5-envs1-2.json").unlink()
+    assert evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path, deadline=time.monotonic() - 1) is None
+    assert ran == [] and not (tmp_path / "summary.json").exists()  # past its deadline: no part starts
+    evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path)
+    assert ran == [range(1, 2)] and json.loads((tmp_path / "episodes.json").read_text()) == records
+    other = init_params(tiny(), jax.random.key(1))  # another policy's parts are not reused
+    assert evaluate.evaluate(other, tiny(), specs, [5], cfg, tmp_path)["policy_digest"] != summary["policy_digest"]
+    assert ran == [range(1, 2), range(0, 1), range(1, 2)]
+    with pytest.raises(ValueError, match="not a contiguous, non-empty range of the 2 envs"):
+        run(params, tiny(), specs, cfg, 5, None, range(1, 3))
+
+
+def test_chunks_cover_the_envs_in_order():
+    assert evaluate.chunks(504, 126) == [range(0, 126), range(126, 252), range(252, 378), range(378, 504)]
+    assert evaluate.chunks(500, 126)[-1] == range(378, 500) and evaluate.chunks(5, None) == [range(0, 5)]
 
 
 def test_cli_rejects_an_unreadable_policy(tmp_path):

@@ -10,7 +10,7 @@ from jaxnav import main_result
 TINY = main_result.Protocol(
     policy="random:tiny:0", families={"cluttered-easy": ("tiny", ("a", "b"))}, seeds=(7,),
     split_specs={"a": ("cluttered-easy:0",), "b": ("cluttered-easy:1",)}, episodes={"a": 2, "b": 2},
-    max_episode_time=1.0, train_overrides={"iterations": 1})
+    max_episode_time=1.0, eval_chunk_envs=1, train_overrides={"iterations": 1})
 
 
 def test_job_order_and_count():
@@ -42,6 +42,9 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     assert not main_result.done(other, done[0], results, runs) and "not run" in main_result.table(other, results)
     records = json.loads((main_result.eval_dir(results, done[-1]) / "episodes.json").read_text())
     assert len(records) == 2 and {r["seed"] for r in records} == {7}
+    assert len(list(main_result.eval_dir(results, done[-1]).glob("parts/*.json"))) == 2  # one env per part
+    log = [json.loads(line) for line in (results / "jobs.jsonl").read_text().splitlines()]
+    assert all(r["slowest_part"] > 0 for r in log if r["kind"] == "eval")
     text = main_result.table(TINY, results)
     assert text.count("| cluttered-easy |") == 4 and "not run" not in text
     summary = json.loads((main_result.eval_dir(results, done[-1]) / "summary.json").read_text())
@@ -131,3 +134,7 @@ def test_an_evaluation_is_expected_to_last_as_its_split_did_last():
     other = main_result.Job("eval", "home", 42, "pretrained", "home-unseen")
     assert main_result.eval_estimate(log, other) == pytest.approx(110.0)  # none of its split: the latest of any
     assert main_result.eval_estimate([], other) == 0.0
+    # an evaluation in parts: its slowest part, even when the call stopped before it was done
+    log.append({"kind": "eval", "family": "home", "split": "home-seen", "seconds": 95.0, "done": False,
+                "slowest_part": 60.0})
+    assert main_result.eval_estimate(log, job) == pytest.approx(66.0)

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -25,13 +26,23 @@ def parse(argv=None):
     ap.add_argument("--runs", default=str(ROOT.parent / "runs" / "main"), help="GRPO run directories (checkpoints; not kept)")
     ap.add_argument("--max-minutes", type=float, help="run: start no job after this; a GRPO run stops at it (mid-iteration: snapshotted, resumed on the same machine)")
     ap.add_argument("--max-jobs", type=int, help="run: stop after completing this many jobs")
+    ap.add_argument("--eval-precision", help="the evaluations' sampler precision (default: the protocol's); parts "
+                    "record it, so parts made with another are run again, never mixed")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
     return ap.parse_args(argv)
 
 
+def protocol_of(args) -> main_result.Protocol:
+    """The protocol the command line names: the default one, with its policy and precision overridden."""
+    protocol = main_result.Protocol(policy=args.policy or "pretrained:navdp_small")
+    if args.eval_precision:
+        protocol = dataclasses.replace(protocol, eval_precision=args.eval_precision)
+    return protocol
+
+
 def main(argv=None) -> int:
     args = parse(argv)
-    protocol = main_result.Protocol(policy=args.policy or "pretrained:navdp_small")
+    protocol = protocol_of(args)
     if args.command == "run":
         deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
         finished = main_result.run_pending(protocol, args.results, args.runs, deadline, args.max_jobs)

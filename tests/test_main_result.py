@@ -87,6 +87,15 @@ def test_cli_status_lists_every_job(capsys, tmp_path):
     assert out.count("[ ]") == 30
 
 
+def test_cli_overrides_the_evaluations_precision_and_nothing_else():
+    from experiments.main_result import parse, protocol_of
+    default = protocol_of(parse(["status"]))
+    picked = protocol_of(parse(["run", "--eval-precision", "bf16-cudnn"]))
+    assert default.eval_precision == "bf16" and picked.eval_precision == "bf16-cudnn"
+    assert picked.eval_config("seen").precision == "bf16-cudnn"
+    assert {**vars(picked), "eval_precision": "bf16"} == vars(default)
+
+
 def test_no_evaluation_starts_that_the_logged_ones_say_would_overrun(tmp_path):
     results = tmp_path / "results"
     results.mkdir()

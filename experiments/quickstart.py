@@ -1,7 +1,7 @@
 """Quickstart: the shipped pretrained policy, evaluated before and after a short GRPO fine-tune.
 
-    python -m experiments.quickstart [--out runs/quickstart]          # about 9-10 min on a 2-core CPU (9 min 49 s, 8 min 47 s measured)
-    python -m experiments.quickstart --iterations 2 --eval-episodes 4 # longer
+    python -m experiments.quickstart [--out runs/quickstart]          # about 11 min on a slow 2-core CPU (11 min 7 s measured)
+    python -m experiments.quickstart --iterations 2 --eval-episodes 4 --train-episodes 4 --num-envs 4  # longer
     python -m experiments.quickstart --tiny --max-time 1               # minutes: the code path only
 
 Loads ``jaxnav/pretrained/navdp_small`` (or ``--policy``), evaluates it on held-out scenes,
@@ -40,12 +40,12 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--policy", help="policy source (default: the shipped navdp_small)")
     ap.add_argument("--eval-scenes", default=",".join(EVAL_SCENES))
     ap.add_argument("--train-scenes", default=",".join(TRAIN_SCENES))
-    ap.add_argument("--eval-episodes", type=int, default=2, help="episodes per evaluation scene")
+    ap.add_argument("--eval-episodes", type=int, default=1, help="episodes per evaluation scene")
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed")
     ap.add_argument("--max-time", type=float, default=12.0, help="episode timeout, s")
     ap.add_argument("--iterations", type=int, default=1, help="GRPO iterations")
-    ap.add_argument("--train-episodes", type=int, default=4, help="episodes collected per iteration")
-    ap.add_argument("--num-envs", type=int, default=4)
+    ap.add_argument("--train-episodes", type=int, default=2, help="episodes collected per iteration")
+    ap.add_argument("--num-envs", type=int, default=2)
     ap.add_argument("--store-every", type=int, default=3, help="store every k-th tick's groups for the update")
     ap.add_argument("--tiny", action="store_true",
                     help="the tiny training preset (and, without --policy, a random tiny policy): the code path only")

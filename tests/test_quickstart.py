@@ -46,7 +46,7 @@ def test_a_failed_run_leaves_no_earlier_summary(tmp_path, monkeypatch):
 
 
 def test_default_configs_are_valid():
-    """The README's main command builds these (its end-to-end run takes ~10 min: not a test)."""
+    """The README's main command builds these (its end-to-end run takes ~11 min: not a test)."""
     cfg, ecfg = quickstart.configs(quickstart.parse([]))
     assert cfg.best_window % 2 == 1 and cfg.policy == "navdp" and ecfg.pictures == 1
 

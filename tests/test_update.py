@@ -123,8 +123,10 @@ def test_micro_batching_is_exact(setup):
     whole = update.make_update(CFG, GCFG, update.UpdateConfig(micro_groups=8))
     out = [fn(update.create_train_state(params, GCFG), batches, jax.random.key(0)) for fn in (upd, whole)]
     (s_micro, m_micro), (s_whole, m_whole) = jax.device_get(out)
-    np.testing.assert_allclose(m_micro["grad_norm"], m_whole["grad_norm"], rtol=1e-5)
-    # the log-ratio sums 7 x 72 rounded terms: ~1e-5 noise on the loss
+    # the log-ratio sums 7 x 72 rounded terms: ~1e-5 noise on the loss and on each ratio, so on
+    # the gradient's norm too (up to 2.1e-5 relative on an AMD EPYC CPU, with or without the
+    # clip); a dropped micro-batch would remove half of the minibatch's terms
+    np.testing.assert_allclose(m_micro["grad_norm"], m_whole["grad_norm"], rtol=1e-4)
     np.testing.assert_allclose(m_micro["loss"], m_whole["loss"], rtol=0, atol=1e-5)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-6), s_micro.trainable,
                  s_whole.trainable)

@@ -1,6 +1,6 @@
 """Quickstart: the shipped pretrained policy, evaluated before and after a short GRPO fine-tune.
 
-    python -m experiments.quickstart [--out runs/quickstart]          # about 11 min on a slow 2-core CPU (11 min 7 s measured)
+    python -m experiments.quickstart [--out runs/quickstart]          # about 10-11 min on a slow 2-core CPU (9 min 42 s, 11 min 7 s measured)
     python -m experiments.quickstart --iterations 2 --eval-episodes 4 --train-episodes 4 --num-envs 4  # longer
     python -m experiments.quickstart --tiny --max-time 1               # minutes: the code path only
 

@@ -41,6 +41,8 @@ def parse(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=int)
     t.add_argument("--precision", choices=["float32", "tf32", "bf16"])
     t.add_argument("--freeze-encoders", action="store_true")
+    t.add_argument("--collision-radius", type=float,
+                   help="critic label: a waypoint this close to an obstacle is a hit (m; 0: only inside one)")
     t.add_argument("--max-minutes", type=float, help="stop (checkpointed) after this long; --resume continues")
     e = sub.add_parser("export", help="write a run's latest parameters as a converted policy directory")
     e.add_argument("--run", required=True, help="pretraining run directory")
@@ -59,7 +61,8 @@ def collect(args) -> dict:
 
 def train(args) -> dict:
     overrides = {k: v for k, v in {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
-                                   "precision": args.precision}.items() if v is not None}
+                                   "precision": args.precision,
+                                   "collision_radius": args.collision_radius}.items() if v is not None}
     if args.freeze_encoders:
         overrides["train_encoders"] = False
     pcfg = pretrain.PRETRAIN_PRESETS[args.preset]().replace(**overrides)

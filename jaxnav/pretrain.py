@@ -47,6 +47,7 @@ from mjx_envs import expert, task, wrappers
 from mjx_envs.scene.grid import occupancy
 
 ROBOT_RADIUS = 0.3  # m
+BODY_HALF_WIDTH = 0.25  # m: the Dingo's half-width, the critic's collision distance
 PLOT_KEYS = ["loss", "eps_loss", "critic_loss", "grad_norm"]
 
 
@@ -307,16 +308,19 @@ def to_world(traj, pose):
 
 
 def critic_label(xy, occupied, clearance, origin, resolution, radius: float = ROBOT_RADIUS,
-                 clearance_weight: float = 1.0, collision_penalty: float = 1.0):
+                 clearance_weight: float = 1.0, collision_penalty: float = 1.0,
+                 collision_radius: float = BODY_HALF_WIDTH):
     """Privileged critic target of world waypoints xy [T, 2] on one grid ([NX, NY]) -> scalar.
 
     label = -(clearance_weight * max(0, radius - c_min) / radius + collision_penalty * hit),
-    c_min = the smallest clearance (distance to the nearest occupied cell, m) at the waypoints'
-    cells, hit = 1 when any waypoint's cell is occupied. In [-(w_c + w_p), 0]; 0 when clear.
+    c_min = the smallest clearance (distance to the nearest occupied cell's centre, m) at the
+    waypoints' cells, hit = 1 when c_min <= collision_radius: the body would touch an obstacle
+    there. Occupied cells have clearance 0, so collision_radius = 0 counts only waypoints inside
+    an occupied cell (the label the shipped navdp_small was trained on). In [-(w_c + w_p), 0].
     """
     ij = jnp.clip(jnp.floor((xy - origin) / resolution).astype(jnp.int32), 0, jnp.asarray(occupied.shape) - 1)
     c_min = clearance[ij[:, 0], ij[:, 1]].min()
-    hit = occupied[ij[:, 0], ij[:, 1]].any()
+    hit = (c_min <= collision_radius) | occupied[ij[:, 0], ij[:, 1]].any()
     return -(clearance_weight * jnp.maximum(radius - c_min, 0.0) / radius + collision_penalty * hit)
 
 
@@ -333,6 +337,7 @@ class PretrainConfig:
     perturb_scale: float = 0.5  # std of the noise added to the expert actions for the critic
     clearance_weight: float = 1.0
     collision_penalty: float = 1.0
+    collision_radius: float = BODY_HALF_WIDTH  # critic_label; 0 = the shipped navdp_small's label
     train_encoders: bool = True  # False: rgbd/goal encoders stay at their initial values
     precision: str = "float32"  # sampler.PRECISIONS
     seed: int = 0
@@ -392,7 +397,8 @@ def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
     def labels(traj, pose, scene, g):  # [B, C, T, A], [B, 3], [B] -> [B, C]
         def one(tr, p, s):
             return critic_label(to_world(tr, p), g["occupied"][s], g["clearance"][s], g["origin"][s],
-                                g["resolution"], ROBOT_RADIUS, pcfg.clearance_weight, pcfg.collision_penalty)
+                                g["resolution"], ROBOT_RADIUS, pcfg.clearance_weight, pcfg.collision_penalty,
+                                pcfg.collision_radius)
         return jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, pose, scene)
 
     def loss(params, batch, key, grids):

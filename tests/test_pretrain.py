@@ -92,10 +92,15 @@ def test_critic_label():
     occ = np.zeros((20, 20), bool)
     occ[10:, :] = True
     clear = np.asarray(ndi.distance_transform_edt(~occ) * 0.1, np.float32)
-    label = lambda x: float(pretrain.critic_label(jnp.array([[x, 0.5]] * 24), occ, clear, jnp.zeros(2), 0.1))
+    def label(x, **kw):
+        return float(pretrain.critic_label(jnp.array([[x, 0.5]] * 24), occ, clear, jnp.zeros(2), 0.1, **kw))
+
     assert label(0.15) == 0.0  # 0.9 m of clearance
-    assert -1.0 < label(0.85) < 0.0  # 0.2 m: clearance penalty only
+    assert label(0.75) == 0.0  # 0.3 m: neither penalty
+    assert label(0.85) == pytest.approx(-(0.1 / 0.3 + 1.0))  # 0.2 m: the 0.25 m half-width touches
+    assert label(0.85, collision_radius=0.0) == pytest.approx(-0.1 / 0.3)  # the old label: no hit
     assert label(1.05) == pytest.approx(-2.0)  # in an occupied cell: full clearance penalty + collision
+    assert label(1.05, collision_radius=0.0) == pytest.approx(-2.0)
 
 
 @pytest.fixture(scope="module")

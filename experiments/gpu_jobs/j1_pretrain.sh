@@ -8,4 +8,5 @@ pack() { cp /tmp/pt/expert/collect.json $OUT/ 2>/dev/null; cp /tmp/pt/run/*.json
   echo "collection + first export took $((SECONDS - t0)) s; training for $left s more"
   mins=$(python -c "print(max(0.5, $left / 60))")
   bash experiments/pretrain_navdp_small.sh /tmp/pt $mins && pack
+  pack_cache
 ) 2>&1 | tee $OUT/pretrain.log | grep -v -i warning

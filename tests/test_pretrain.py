@@ -183,3 +183,17 @@ def test_a_killed_collection_goes_on_from_its_last_shard(data_dir, tmp_path, mon
     assert resumed.keys() == whole.keys()
     for k in whole:  # the same data as the uninterrupted collection
         np.testing.assert_allclose(resumed[k], whole[k], atol=1e-6, err_msg=k)
+
+
+@pytest.mark.parametrize("flags, radius", [([], pretrain.BODY_HALF_WIDTH), (["--collision-radius", "0"], 0.0)])
+def test_cli_sets_the_critics_collision_radius_and_nothing_else(monkeypatch, flags, radius):
+    from experiments import pretrain as cli
+    seen = {}
+
+    def fake(cfg, pcfg, data_dir, run_dir, resume, time_limit_s):
+        seen["pcfg"] = pcfg
+        return pretrain.PretrainState(step=0, params={}, opt_state=())
+
+    monkeypatch.setattr(cli.pretrain, "pretrain", fake)
+    assert cli.main(["train", "--data", "d", "--out", "o", *flags]) == 0
+    assert seen["pcfg"] == pretrain.tiny().replace(collision_radius=radius)

@@ -389,17 +389,30 @@ def device_grids(grids: dict) -> dict:
     return {k: jnp.asarray(grids[k]) for k in ("occupied", "clearance", "origin", "resolution")}
 
 
-def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
-    """``loss(params, batch, key, grids) -> (loss, metrics)``; ``grids`` from ``device_grids``."""
-    dtype = sampler.PRECISIONS[pcfg.precision][0]
-    model, sched = NavDP(cfg, dtype=dtype), diffusion.make_schedule(cfg.diffusion_steps)
-
+def _critic_pairs(cfg: PolicyConfig, pcfg: PretrainConfig, model: NavDP):
+    """``pairs(params, static, x0, batch, key, grids) -> (critic, label)``, [B, 2] each: the expert
+    actions x0 [B, T, A] and a perturbation of them drawn from ``key``."""
     def labels(traj, pose, scene, g):  # [B, C, T, A], [B, 3], [B] -> [B, C]
         def one(tr, p, s):
             return critic_label(to_world(tr, p), g["occupied"][s], g["clearance"][s], g["origin"][s],
                                 g["resolution"], ROBOT_RADIUS, pcfg.clearance_weight, pcfg.collision_penalty,
                                 pcfg.collision_radius)
         return jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, pose, scene)
+
+    def pairs(params, static, x0, batch, key, grids):
+        pert = jnp.clip(x0 + pcfg.perturb_scale * jax.random.normal(key, x0.shape), -1.0, 1.0)
+        cand = jnp.stack([x0, pert], axis=1)  # [B, 2, T, A]: expert, perturbed
+        target = labels(actions_to_trajectory(cand), batch["pose"], batch["scene"], grids)
+        return sampler.score(params, cfg, cand, static, pcfg.precision), target
+
+    return pairs
+
+
+def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
+    """``loss(params, batch, key, grids) -> (loss, metrics)``; ``grids`` from ``device_grids``."""
+    dtype = sampler.PRECISIONS[pcfg.precision][0]
+    model, sched = NavDP(cfg, dtype=dtype), diffusion.make_schedule(cfg.diffusion_steps)
+    critic_pairs = _critic_pairs(cfg, pcfg, model)
 
     def loss(params, batch, key, grids):
         k_t, k_eps, k_pert = jax.random.split(key, 3)
@@ -417,10 +430,7 @@ def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
 
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion_steps)
         eps_l = epsilon_loss(eps_fn, x0, t, jax.random.normal(k_eps, x0.shape), sched.alphas_cumprod)
-        pert = jnp.clip(x0 + pcfg.perturb_scale * jax.random.normal(k_pert, x0.shape), -1.0, 1.0)
-        cand = jnp.stack([x0, pert], axis=1)  # [B, 2, T, A]: expert, perturbed
-        target = labels(actions_to_trajectory(cand), batch["pose"], batch["scene"], grids)
-        value = sampler.score(params, cfg, cand, static, pcfg.precision)
+        value, target = critic_pairs(params, static, x0, batch, k_pert, grids)
         critic_l = jnp.mean(jnp.square(value - target))
         total = eps_l + pcfg.critic_weight * critic_l
         return total, {"loss": total, "eps_loss": eps_l, "critic_loss": critic_l,
@@ -428,6 +438,22 @@ def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
                        "critic_expert": value[:, 0].mean(), "critic_perturbed": value[:, 1].mean()}
 
     return loss
+
+
+def make_critic_check(cfg: PolicyConfig, pcfg: PretrainConfig):
+    """Jitted ``check(params, batch, key, grids) -> (critic, label)``, [B, 2] each (expert,
+    perturbed): the pairs the loss of ``make_loss`` fits, with the same perturbation per key."""
+    model = NavDP(cfg, dtype=sampler.PRECISIONS[pcfg.precision][0])
+    critic_pairs = _critic_pairs(cfg, pcfg, model)
+
+    @jax.jit
+    def check(params, batch, key, grids):
+        memory, goal = sampler.encode(params, cfg, _observation(batch, cfg), "pointgoal", pcfg.precision)
+        static = model.apply({"params": params}, goal, memory, method=NavDP.static_cond_kv)
+        x0 = trajectory_to_actions(batch["trajectory"])
+        return critic_pairs(params, static, x0, batch, jax.random.split(key, 3)[2], grids)
+
+    return check
 
 
 def make_train_step(cfg: PolicyConfig, pcfg: PretrainConfig, grids: dict):

@@ -197,3 +197,22 @@ def test_cli_sets_the_critics_collision_radius_and_nothing_else(monkeypatch, fla
     monkeypatch.setattr(cli.pretrain, "pretrain", fake)
     assert cli.main(["train", "--data", "d", "--out", "o", *flags]) == 0
     assert seen["pcfg"] == pretrain.tiny().replace(collision_radius=radius)
+
+
+def test_auc_of_low_critic_values_hand_checked():
+    from experiments.critic_check import auc_low_flags
+    positive = np.array([True, False, True, False])
+    assert auc_low_flags(np.array([0.0, 1.0, 2.0, 3.0]), positive) == 0.75  # 3 of the 4 (hit, clear) pairs
+    assert auc_low_flags(np.array([1.0, 1.0]), np.array([True, False])) == 0.5  # a tie counts half
+    assert np.isnan(auc_low_flags(np.zeros(3), np.zeros(3, bool)))
+
+
+def test_critic_check_reports_hit_rates_and_aucs(data_dir, tmp_path):
+    from experiments import critic_check
+    out = tmp_path / "check.json"
+    assert critic_check.main(["--data", str(data_dir), "--policy", "random:tiny:0", "--samples", "5",
+                              "--batch", "2", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["pairs"] == 5 and r["critic_min"] <= r["critic_median"]
+    for w in ("expert", "perturbed"):  # a waypoint inside an occupied cell is also within the half-width
+        assert 0.0 <= r[f"hit_rate_centre_{w}"] <= r[f"hit_rate_body_{w}"] <= 1.0

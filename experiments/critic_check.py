@@ -6,7 +6,8 @@ On samples of a pretraining dataset (``experiments.pretrain collect``; drawn wit
 as in training) it scores each expert trajectory and one perturbation of it (the pairs the
 critic is trained on) and labels them from the true scene map: a hit by the body (a waypoint
 within the robot's half-width of an obstacle) and a hit by the centre alone (a waypoint inside
-an occupied cell; the shipped navdp_small's label). It prints the hit rates and, for each kind
+an occupied cell; the shipped navdp_small's label), turn commands where the robot stands
+(``pretrain.in_place``). It prints the hit rates and, for each kind
 of hit, the AUC with which a low critic value flags it (0.5: no better than chance), over all
 pairs and among the perturbed ones alone (there expert-likeness cannot give hits away), and the
 rank correlation of the critic with the training label.

@@ -43,6 +43,8 @@ def parse(argv=None) -> argparse.Namespace:
     t.add_argument("--freeze-encoders", action="store_true")
     t.add_argument("--collision-radius", type=float,
                    help="critic label: a waypoint this close to an obstacle is a hit (m; 0: only inside one)")
+    t.add_argument("--turns-as-paths", action="store_true",
+                   help="critic label: score the expert's turn commands as the lines they draw (the shipped label)")
     t.add_argument("--max-minutes", type=float, help="stop (checkpointed) after this long; --resume continues")
     e = sub.add_parser("export", help="write a run's latest parameters as a converted policy directory")
     e.add_argument("--run", required=True, help="pretraining run directory")
@@ -65,6 +67,8 @@ def train(args) -> dict:
                                    "collision_radius": args.collision_radius}.items() if v is not None}
     if args.freeze_encoders:
         overrides["train_encoders"] = False
+    if args.turns_as_paths:
+        overrides["turns_in_place"] = False
     pcfg = pretrain.PRETRAIN_PRESETS[args.preset]().replace(**overrides)
     limit = None if args.max_minutes is None else 60 * args.max_minutes
     state = pretrain.pretrain(policy_preset(args.policy), pcfg, args.data, args.out, resume=args.resume,

@@ -307,6 +307,13 @@ def to_world(traj, pose):
     return jnp.stack([c * x - s * y, s * x + c * y], -1) + pose[..., None, :2]
 
 
+def in_place(traj):
+    """A trajectory [T, >=2] with no forward component (x = 0 throughout: the expert's turn-in-place
+    command, a 1 m line to the side the tracker turns toward, or its stop) as the robot's own
+    position: the robot turns or stands there, it does not drive the line."""
+    return jnp.where(jnp.all(jnp.abs(traj[:, 0]) < 1e-6), jnp.zeros_like(traj), traj)
+
+
 def critic_label(xy, occupied, clearance, origin, resolution, radius: float = ROBOT_RADIUS,
                  clearance_weight: float = 1.0, collision_penalty: float = 1.0,
                  collision_radius: float = BODY_HALF_WIDTH):
@@ -338,6 +345,7 @@ class PretrainConfig:
     clearance_weight: float = 1.0
     collision_penalty: float = 1.0
     collision_radius: float = BODY_HALF_WIDTH  # critic_label; 0 = the shipped navdp_small's label
+    turns_in_place: bool = True  # in_place before labelling; False = the shipped navdp_small's label
     train_encoders: bool = True  # False: rgbd/goal encoders stay at their initial values
     precision: str = "float32"  # sampler.PRECISIONS
     seed: int = 0
@@ -394,6 +402,7 @@ def _critic_pairs(cfg: PolicyConfig, pcfg: PretrainConfig, model: NavDP):
     actions x0 [B, T, A] and a perturbation of them drawn from ``key``."""
     def labels(traj, pose, scene, g):  # [B, C, T, A], [B, 3], [B] -> [B, C]
         def one(tr, p, s):
+            tr = in_place(tr) if pcfg.turns_in_place else tr
             return critic_label(to_world(tr, p), g["occupied"][s], g["clearance"][s], g["origin"][s],
                                 g["resolution"], ROBOT_RADIUS, pcfg.clearance_weight, pcfg.collision_penalty,
                                 pcfg.collision_radius)

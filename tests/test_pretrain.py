@@ -185,8 +185,9 @@ def test_a_killed_collection_goes_on_from_its_last_shard(data_dir, tmp_path, mon
         np.testing.assert_allclose(resumed[k], whole[k], atol=1e-6, err_msg=k)
 
 
-@pytest.mark.parametrize("flags, radius", [([], pretrain.BODY_HALF_WIDTH), (["--collision-radius", "0"], 0.0)])
-def test_cli_sets_the_critics_collision_radius_and_nothing_else(monkeypatch, flags, radius):
+@pytest.mark.parametrize("flags, changes", [([], {}), (["--collision-radius", "0"], {"collision_radius": 0.0}),
+                                            (["--turns-as-paths"], {"turns_in_place": False})])
+def test_cli_sets_the_critics_label_and_nothing_else(monkeypatch, flags, changes):
     from experiments import pretrain as cli
     seen = {}
 
@@ -196,7 +197,21 @@ def test_cli_sets_the_critics_collision_radius_and_nothing_else(monkeypatch, fla
 
     monkeypatch.setattr(cli.pretrain, "pretrain", fake)
     assert cli.main(["train", "--data", "d", "--out", "o", *flags]) == 0
-    assert seen["pcfg"] == pretrain.tiny().replace(collision_radius=radius)
+    assert seen["pcfg"] == pretrain.tiny().replace(**changes)
+
+
+def test_turn_commands_are_labelled_where_the_robot_stands():
+    turn = jnp.stack([jnp.zeros(24), jnp.linspace(1 / 24, 1.0, 24), jnp.zeros(24)], -1)  # expert.act's turn
+    np.testing.assert_array_equal(pretrain.in_place(turn), jnp.zeros_like(turn))
+    path = turn.at[:, 0].set(0.01)
+    np.testing.assert_array_equal(pretrain.in_place(path), path)
+    occ = np.zeros((20, 20), bool)
+    occ[:, 15:] = True  # a wall 0.5 m to the robot's left (+y) at (0.5, 1.0)
+    clear = np.asarray(ndi.distance_transform_edt(~occ) * 0.1, np.float32)
+    label = lambda tr: float(pretrain.critic_label(pretrain.to_world(tr, jnp.array([0.5, 1.0, 0.0])), occ, clear,
+                                                   jnp.zeros(2), 0.1))
+    assert label(turn[:, :2]) == pytest.approx(-(0.3 / 0.3 + 1.0))  # the line runs into the wall
+    assert label(pretrain.in_place(turn)[:, :2]) == 0.0  # turning where it stands, 0.5 m from it: clear
 
 
 def test_auc_of_low_critic_values_hand_checked():

@@ -45,6 +45,8 @@ def parse(argv=None) -> argparse.Namespace:
                    help="critic label: a waypoint this close to an obstacle is a hit (m; 0: only inside one)")
     t.add_argument("--turns-as-paths", action="store_true",
                    help="critic label: score the expert's turn commands as the lines they draw (the shipped label)")
+    t.add_argument("--path-samples", type=int,
+                   help="critic label: points per segment of the path from the robot (0: the waypoints alone, the shipped label)")
     t.add_argument("--max-minutes", type=float, help="stop (checkpointed) after this long; --resume continues")
     e = sub.add_parser("export", help="write a run's latest parameters as a converted policy directory")
     e.add_argument("--run", required=True, help="pretraining run directory")
@@ -64,7 +66,8 @@ def collect(args) -> dict:
 def train(args) -> dict:
     overrides = {k: v for k, v in {"steps": args.steps, "batch": args.batch, "lr": args.lr, "seed": args.seed,
                                    "precision": args.precision,
-                                   "collision_radius": args.collision_radius}.items() if v is not None}
+                                   "collision_radius": args.collision_radius,
+                                   "path_samples": args.path_samples}.items() if v is not None}
     if args.freeze_encoders:
         overrides["train_encoders"] = False
     if args.turns_as_paths:

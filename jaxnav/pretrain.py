@@ -18,7 +18,8 @@ Losses (B samples, T = 24 waypoints, A = 3):
     x0 = ``trajectory_to_actions`` of the expert trajectory, the decoder conditioned on
     [time, goal x3, memory] as in ``jaxnav.sampler``.
   critic: MSE of NavDP's critic on the expert actions and on perturbed ones
-    (clip(x0 + scale * N(0, 1), -1, 1)) against ``critic_label`` from the true grid.
+    (clip(x0 + scale * N(0, 1), -1, 1), the third channel left at the expert's 0) against
+    ``critic_label`` from the true grid, along the path swept from the robot (``swept``).
 """
 from __future__ import annotations
 
@@ -314,15 +315,27 @@ def in_place(traj):
     return jnp.where(jnp.all(jnp.abs(traj[:, 0]) < 1e-6), jnp.zeros_like(traj), traj)
 
 
+def swept(xy, start, samples: int):
+    """Points along the path start -> xy[0] -> ... -> xy[-1] ([T, 2] world, start [2]):
+    ``start`` and ``samples`` evenly spaced points on each segment, its end included ->
+    [1 + T * samples, 2]; samples = 0 returns the waypoints alone (the shipped navdp_small's label)."""
+    if samples == 0:
+        return xy
+    ends = jnp.concatenate([start[None], xy])
+    f = jnp.arange(1, samples + 1, dtype=xy.dtype)[None, :, None] / samples
+    seg = ends[:-1, None] + f * (ends[1:] - ends[:-1])[:, None]
+    return jnp.concatenate([start[None], seg.reshape(-1, 2)])
+
+
 def critic_label(xy, occupied, clearance, origin, resolution, radius: float = ROBOT_RADIUS,
                  clearance_weight: float = 1.0, collision_penalty: float = 1.0,
                  collision_radius: float = BODY_HALF_WIDTH):
-    """Privileged critic target of world waypoints xy [T, 2] on one grid ([NX, NY]) -> scalar.
+    """Privileged critic target of world points xy [P, 2] (``swept``) on one grid ([NX, NY]) -> scalar.
 
     label = -(clearance_weight * max(0, radius - c_min) / radius + collision_penalty * hit),
     c_min = the smallest clearance (distance to the nearest occupied cell's centre, m) at the
-    waypoints' cells, hit = 1 when c_min <= collision_radius: the body would touch an obstacle
-    there. Occupied cells have clearance 0, so collision_radius = 0 counts only waypoints inside
+    points' cells, hit = 1 when c_min <= collision_radius: the body would touch an obstacle
+    there. Occupied cells have clearance 0, so collision_radius = 0 counts only points inside
     an occupied cell (the label the shipped navdp_small was trained on). In [-(w_c + w_p), 0].
     """
     ij = jnp.clip(jnp.floor((xy - origin) / resolution).astype(jnp.int32), 0, jnp.asarray(occupied.shape) - 1)
@@ -346,6 +359,7 @@ class PretrainConfig:
     collision_penalty: float = 1.0
     collision_radius: float = BODY_HALF_WIDTH  # critic_label; 0 = the shipped navdp_small's label
     turns_in_place: bool = True  # in_place before labelling; False = the shipped navdp_small's label
+    path_samples: int = 16  # critic label points per segment, from the robot on (swept); 0 = the shipped label
     train_encoders: bool = True  # False: rgbd/goal encoders stay at their initial values
     precision: str = "float32"  # sampler.PRECISIONS
     seed: int = 0
@@ -403,13 +417,16 @@ def _critic_pairs(cfg: PolicyConfig, pcfg: PretrainConfig, model: NavDP):
     def labels(traj, pose, scene, g):  # [B, C, T, A], [B, 3], [B] -> [B, C]
         def one(tr, p, s):
             tr = in_place(tr) if pcfg.turns_in_place else tr
-            return critic_label(to_world(tr, p), g["occupied"][s], g["clearance"][s], g["origin"][s],
+            return critic_label(swept(to_world(tr, p), p[:2], pcfg.path_samples), g["occupied"][s],
+                                g["clearance"][s], g["origin"][s],
                                 g["resolution"], ROBOT_RADIUS, pcfg.clearance_weight, pcfg.collision_penalty,
                                 pcfg.collision_radius)
         return jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, pose, scene)
 
     def pairs(params, static, x0, batch, key, grids):
-        pert = jnp.clip(x0 + pcfg.perturb_scale * jax.random.normal(key, x0.shape), -1.0, 1.0)
+        noise = pcfg.perturb_scale * jax.random.normal(key, x0.shape)
+        noise = noise.at[..., 2].set(0.0)  # the expert's third channel is 0: no expert-or-not shortcut
+        pert = jnp.clip(x0 + noise, -1.0, 1.0)
         cand = jnp.stack([x0, pert], axis=1)  # [B, 2, T, A]: expert, perturbed
         target = labels(actions_to_trajectory(cand), batch["pose"], batch["scene"], grids)
         return sampler.score(params, cfg, cand, static, pcfg.precision), target

@@ -103,6 +103,21 @@ def test_critic_label():
     assert label(1.05, collision_radius=0.0) == pytest.approx(-2.0)
 
 
+def test_swept_path_catches_a_wall_between_waypoints():
+    occ = np.zeros((40, 20), bool)
+    occ[20, :] = True  # a one-cell (0.05 m) wall across x = 1.0-1.05
+    clear = np.asarray(ndi.distance_transform_edt(~occ) * 0.05, np.float32)
+    xy = jnp.array([[0.85, 0.5], [1.2, 0.5]])  # one 0.35 m step over the wall, both ends clear of it
+    start = jnp.array([0.5, 0.5])
+    pts = np.asarray(pretrain.swept(xy, start, 4))
+    assert pts.shape == (9, 2)
+    np.testing.assert_allclose(pts[[0, 4, 8]], [[0.5, 0.5], [0.85, 0.5], [1.2, 0.5]], atol=1e-6)
+    np.testing.assert_allclose(pts[5], [0.9375, 0.5], atol=1e-6)
+    label = lambda p: float(pretrain.critic_label(p, occ, clear, jnp.zeros(2), 0.05, collision_radius=0.0))
+    assert label(pretrain.swept(xy, start, 0)) == pytest.approx(-(0.3 - 0.15) / 0.3)  # waypoints: no hit
+    assert label(pretrain.swept(xy, start, 16)) == pytest.approx(-2.0)  # the path crosses the wall
+
+
 @pytest.fixture(scope="module")
 def params():
     return pretrain.init_params(CFG, jax.random.key(0))
@@ -186,7 +201,8 @@ def test_a_killed_collection_goes_on_from_its_last_shard(data_dir, tmp_path, mon
 
 
 @pytest.mark.parametrize("flags, changes", [([], {}), (["--collision-radius", "0"], {"collision_radius": 0.0}),
-                                            (["--turns-as-paths"], {"turns_in_place": False})])
+                                            (["--turns-as-paths"], {"turns_in_place": False}),
+                                            (["--path-samples", "0"], {"path_samples": 0})])
 def test_cli_sets_the_critics_label_and_nothing_else(monkeypatch, flags, changes):
     from experiments import pretrain as cli
     seen = {}

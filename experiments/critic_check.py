@@ -3,20 +3,22 @@
     python -m experiments.critic_check --data data/expert [--policy DIR] [--samples 512] [--out check.json]
 
 On samples of a pretraining dataset (``experiments.pretrain collect``; drawn with replacement,
-as in training) it scores each expert trajectory and one perturbation of it (the pairs the
-critic is trained on) and labels them from the true scene map: a hit by the body (a waypoint
-within the robot's half-width of an obstacle) and a hit by the centre alone (a waypoint inside
-an occupied cell; the shipped navdp_small's label), turn commands where the robot stands
-(``pretrain.in_place``). It prints the hit rates and, for each kind
-of hit, the AUC with which a low critic value flags it (0.5: no better than chance), over all
-pairs and among the perturbed ones alone (there expert-likeness cannot give hits away), and the
-rank correlation of the critic with the training label.
+as in training, from steps no run reaches) it scores each expert trajectory and one
+perturbation of it (the pairs the critic is trained on) and labels them from the true scene map
+along the path swept from the robot (``pretrain.swept``): a hit by the body (a point within the
+robot's half-width of an obstacle) and a hit by the centre alone (a point inside an occupied
+cell), turn commands where the robot stands (``pretrain.in_place``). It prints the hit rates
+and, for each kind of hit, the AUC with which a low critic value flags it (0.5: no better than
+chance), over all pairs and among the perturbed ones alone (there expert-likeness cannot give
+hits away), and the rank correlation of the critic with the label it was trained on (its
+``training.json``; today's default label for a policy without one).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -47,15 +49,29 @@ def auc_low_flags(score, positive) -> float:
     return float(stats.mannwhitneyu(neg, pos).statistic / (pos.size * neg.size))
 
 
-def pairs(params, cfg, data, grids, samples: int, batch: int, seed: int) -> dict:
-    """Critic, training label and hits ([N, 2]: expert, perturbed) of ``samples`` dataset samples."""
+FRESH = 10**6  # draws from steps no pretraining run reaches: not the batches a critic was fitted on
+
+
+def training_label(source: str) -> tuple[pretrain.PretrainConfig, str]:
+    """The label config a policy's critic was trained with (its ``training.json``) and where it came
+    from; today's default label for a policy without one."""
+    path = Path(source) / "training.json"
+    if path.is_file():
+        return pretrain.recorded_config(json.loads(path.read_text())["pretrain"]), str(path)
+    return pretrain.PretrainConfig(), "default"
+
+
+def pairs(params, cfg, data, grids, samples: int, batch: int, seed: int,
+          label_cfg: pretrain.PretrainConfig | None = None) -> dict:
+    """Critic, training label (``label_cfg``'s; default today's) and hits ([N, 2]: expert,
+    perturbed) of ``samples`` dataset samples. Hits are judged along the swept path."""
     pcfg = pretrain.PretrainConfig(batch=batch, seed=seed)
     dgrids = pretrain.device_grids(grids)
-    label_check = pretrain.make_critic_check(cfg, pcfg)
+    label_check = pretrain.make_critic_check(cfg, (label_cfg or pcfg).replace(batch=batch, seed=seed))
     hit_checks = {k: pretrain.make_critic_check(cfg, pcfg.replace(collision_radius=r, clearance_weight=0.0,
                                                                   collision_penalty=1.0)) for k, r in HITS.items()}
     out = {"critic": [], "label": [], **{k: [] for k in HITS}}
-    for step in range(-(-samples // batch)):
+    for step in range(FRESH, FRESH + -(-samples // batch)):
         b = pretrain.batch_at(data, step, batch, seed)
         key = jax.random.fold_in(jax.random.key(seed), step)
         critic, label = label_check(params, b, key, dgrids)
@@ -82,10 +98,11 @@ def main(argv=None) -> int:
     source = args.policy or str(pretrained.path())
     cfg, params = train._base_policy(source)
     data, grids = pretrain.load_dataset(args.data)
-    result = {"policy": source, "data": args.data, "seed": args.seed,
-              **figures(pairs(params, cfg, data, grids, args.samples, args.batch, args.seed))}
-    if args.out:
-        atomic_write_json(args.out, result)
+    label_cfg, label_from = training_label(source)
+    result = {"policy": source, "data": args.data, "seed": args.seed, "label_from": label_from,
+              **figures(pairs(params, cfg, data, grids, args.samples, args.batch, args.seed, label_cfg))}
+    if args.out:  # NaN (no hits of a kind) as null: valid JSON
+        atomic_write_json(args.out, {k: None if isinstance(v, float) and np.isnan(v) else v for k, v in result.items()})
     print(json.dumps(result, indent=1))
     return 0
 

@@ -370,6 +370,16 @@ class PretrainConfig:
         return dataclasses.replace(self, **kw)
 
 
+# the critic label of the shipped navdp_small (2026-12-16), which its recorded config predates
+SHIPPED_LABEL = {"collision_radius": 0.0, "turns_in_place": False, "path_samples": 0}
+
+
+def recorded_config(pretrain: dict) -> PretrainConfig:
+    """The PretrainConfig a run recorded (``run.json`` / ``training.json`` "pretrain"); label
+    fields added after the run take the values that were its behaviour (``SHIPPED_LABEL``)."""
+    return PretrainConfig(**(SHIPPED_LABEL | pretrain))
+
+
 def tiny() -> PretrainConfig:
     return PretrainConfig(lr=1e-3, warmup=0, batch=4, steps=4, ckpt_every=2, log_every=1)
 
@@ -597,7 +607,7 @@ def export_policy(run_dir, out_dir, overwrite: bool = False) -> dict:
     from checkpoints_port.convert import save_converted
 
     run = json.loads((Path(run_dir) / "run.json").read_text())
-    cfg, pcfg = policy_from_dict(run["policy_config"]), PretrainConfig(**run["pretrain"])
+    cfg, pcfg = policy_from_dict(run["policy_config"]), recorded_config(run["pretrain"])
     like = _tree(create_state(jax.eval_shape(lambda: init_params(cfg, jax.random.key(0))), pcfg))
     like = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like)
     ckpt = Checkpoints(run_dir)

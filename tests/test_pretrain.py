@@ -1,4 +1,5 @@
 """Imitation pretraining: expert collection on disk, action/trajectory inverse, losses, train step, resume."""
+import dataclasses
 import json
 import shutil
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 
-from jaxnav import config, diffusion, pretrain
+from jaxnav import config, diffusion, pretrain, pretrained
 from jaxnav.envs import load_scene
 from mjx_envs import expert
 from mjx_envs.scene.grid import occupancy
@@ -230,6 +231,16 @@ def test_turn_commands_are_labelled_where_the_robot_stands():
     assert label(pretrain.in_place(turn)[:, :2]) == 0.0  # turning where it stands, 0.5 m from it: clear
 
 
+def test_recorded_configs_keep_the_label_they_were_trained_with(tmp_path):
+    from experiments import critic_check
+    assert critic_check.training_label(str(tmp_path)) == (pretrain.PretrainConfig(), "default")
+    shipped, source = critic_check.training_label(str(pretrained.path()))  # recorded before the label fields
+    assert (shipped.collision_radius, shipped.turns_in_place, shipped.path_samples) == (0.0, False, 0)
+    assert source.endswith("training.json") and shipped.steps == 6000
+    today = dataclasses.asdict(pretrain.small())
+    assert pretrain.recorded_config(today) == pretrain.small()
+
+
 def test_auc_of_low_critic_values_hand_checked():
     from experiments.critic_check import auc_low_flags
     positive = np.array([True, False, True, False])
@@ -244,6 +255,6 @@ def test_critic_check_reports_hit_rates_and_aucs(data_dir, tmp_path):
     assert critic_check.main(["--data", str(data_dir), "--policy", "random:tiny:0", "--samples", "5",
                               "--batch", "2", "--out", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert r["pairs"] == 5 and r["critic_min"] <= r["critic_median"]
+    assert r["pairs"] == 5 and r["critic_min"] <= r["critic_median"] and r["label_from"] == "default"
     for w in ("expert", "perturbed"):  # a waypoint inside an occupied cell is also within the half-width
         assert 0.0 <= r[f"hit_rate_centre_{w}"] <= r[f"hit_rate_body_{w}"] <= 1.0

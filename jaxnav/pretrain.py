@@ -421,34 +421,27 @@ def device_grids(grids: dict) -> dict:
     return {k: jnp.asarray(grids[k]) for k in ("occupied", "clearance", "origin", "resolution")}
 
 
-def _critic_pairs(cfg: PolicyConfig, pcfg: PretrainConfig, model: NavDP):
-    """``pairs(params, static, x0, batch, key, grids) -> (critic, label)``, [B, 2] each: the expert
-    actions x0 [B, T, A] and a perturbation of them drawn from ``key``."""
-    def labels(traj, pose, scene, g):  # [B, C, T, A], [B, 3], [B] -> [B, C]
-        def one(tr, p, s):
-            tr = in_place(tr) if pcfg.turns_in_place else tr
-            return critic_label(swept(to_world(tr, p), p[:2], pcfg.path_samples), g["occupied"][s],
-                                g["clearance"][s], g["origin"][s],
-                                g["resolution"], ROBOT_RADIUS, pcfg.clearance_weight, pcfg.collision_penalty,
-                                pcfg.collision_radius)
-        return jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, pose, scene)
+def critic_candidates(pcfg: PretrainConfig, x0, batch, key, grids):
+    """The critic's training pairs and their labels: the expert actions x0 [B, T, A] and a
+    perturbation of them drawn from ``key`` -> (actions [B, 2, T, A], label [B, 2])."""
+    def one(tr, p, s):
+        tr = in_place(tr) if pcfg.turns_in_place else tr
+        return critic_label(swept(to_world(tr, p), p[:2], pcfg.path_samples), grids["occupied"][s],
+                            grids["clearance"][s], grids["origin"][s], grids["resolution"], ROBOT_RADIUS,
+                            pcfg.clearance_weight, pcfg.collision_penalty, pcfg.collision_radius)
 
-    def pairs(params, static, x0, batch, key, grids):
-        noise = pcfg.perturb_scale * jax.random.normal(key, x0.shape)
-        noise = noise.at[..., 2].set(0.0)  # the expert's third channel is 0: no expert-or-not shortcut
-        pert = jnp.clip(x0 + noise, -1.0, 1.0)
-        cand = jnp.stack([x0, pert], axis=1)  # [B, 2, T, A]: expert, perturbed
-        target = labels(actions_to_trajectory(cand), batch["pose"], batch["scene"], grids)
-        return sampler.score(params, cfg, cand, static, pcfg.precision), target
-
-    return pairs
+    noise = pcfg.perturb_scale * jax.random.normal(key, x0.shape)
+    noise = noise.at[..., 2].set(0.0)  # the expert's third channel is 0: no expert-or-not shortcut
+    cand = jnp.stack([x0, jnp.clip(x0 + noise, -1.0, 1.0)], axis=1)  # [B, 2, T, A]: expert, perturbed
+    traj = actions_to_trajectory(cand)
+    label = jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, batch["pose"], batch["scene"])
+    return cand, label
 
 
 def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
     """``loss(params, batch, key, grids) -> (loss, metrics)``; ``grids`` from ``device_grids``."""
     dtype = sampler.PRECISIONS[pcfg.precision][0]
     model, sched = NavDP(cfg, dtype=dtype), diffusion.make_schedule(cfg.diffusion_steps)
-    critic_pairs = _critic_pairs(cfg, pcfg, model)
 
     def loss(params, batch, key, grids):
         k_t, k_eps, k_pert = jax.random.split(key, 3)
@@ -466,7 +459,8 @@ def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
 
         t = jax.random.randint(k_t, (b,), 0, cfg.diffusion_steps)
         eps_l = epsilon_loss(eps_fn, x0, t, jax.random.normal(k_eps, x0.shape), sched.alphas_cumprod)
-        value, target = critic_pairs(params, static, x0, batch, k_pert, grids)
+        cand, target = critic_candidates(pcfg, x0, batch, k_pert, grids)
+        value = sampler.score(params, cfg, cand, static, pcfg.precision)
         critic_l = jnp.mean(jnp.square(value - target))
         total = eps_l + pcfg.critic_weight * critic_l
         return total, {"loss": total, "eps_loss": eps_l, "critic_loss": critic_l,
@@ -476,18 +470,20 @@ def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
     return loss
 
 
-def make_critic_check(cfg: PolicyConfig, pcfg: PretrainConfig):
+def make_critic_check(cfg: PolicyConfig, pcfg: PretrainConfig, features: bool = False):
     """Jitted ``check(params, batch, key, grids) -> (critic, label)``, [B, 2] each (expert,
-    perturbed): the pairs the loss of ``make_loss`` fits, with the same perturbation per key."""
+    perturbed): the pairs the loss of ``make_loss`` fits, with the same perturbation per key.
+    features=True returns what ``critic_head`` reads ([B, 2, D]) in place of the critic."""
     model = NavDP(cfg, dtype=sampler.PRECISIONS[pcfg.precision][0])
-    critic_pairs = _critic_pairs(cfg, pcfg, model)
+    head_input = sampler.critic_features if features else sampler.score
 
     @jax.jit
     def check(params, batch, key, grids):
         memory, goal = sampler.encode(params, cfg, _observation(batch, cfg), "pointgoal", pcfg.precision)
         static = model.apply({"params": params}, goal, memory, method=NavDP.static_cond_kv)
         x0 = trajectory_to_actions(batch["trajectory"])
-        return critic_pairs(params, static, x0, batch, jax.random.split(key, 3)[2], grids)
+        cand, label = critic_candidates(pcfg, x0, batch, jax.random.split(key, 3)[2], grids)
+        return head_input(params, cfg, cand, static, pcfg.precision), label
 
     return check
 

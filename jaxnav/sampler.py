@@ -210,6 +210,13 @@ def score(params, cfg: PolicyConfig, actions, static, precision: str = "float32"
     return crit.astype(jnp.float32)
 
 
+def critic_features(params, cfg: PolicyConfig, actions, static, precision: str = "float32"):
+    """The pooled features [B, G, D] that ``critic_head`` maps to the critic values of actions [B, G, T, A]."""
+    model = _model(cfg, precision)
+    feats = _per_candidate(lambda xg: _apply(model, params, NavDP.critic_features, xg, static), actions)
+    return feats.astype(jnp.float32)
+
+
 def to_trajectories(actions, task: str):
     """NavDP's cumsum(actions / 4), zeroing x, y of short candidates for goal-directed tasks."""
     traj = jnp.cumsum(actions / 4.0, axis=-2)

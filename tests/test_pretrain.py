@@ -241,6 +241,42 @@ def test_recorded_configs_keep_the_label_they_were_trained_with(tmp_path):
     assert pretrain.recorded_config(today) == pretrain.small()
 
 
+def test_ridge_fit_recovers_a_linear_map_and_shrinks_with_the_penalty():
+    from jaxnav.critic_fit import ridge_fit
+    x = np.random.default_rng(0).normal(size=(50, 3))
+    y = x @ np.array([1.0, -2.0, 0.5]) + 3.0
+    w, b = ridge_fit(x, y, 0.0)
+    np.testing.assert_allclose(w, [1.0, -2.0, 0.5], rtol=1e-9)
+    assert b == pytest.approx(3.0, rel=1e-9)
+    w1, b1 = ridge_fit(x, y, 1.0)
+    assert np.linalg.norm(w1) < np.linalg.norm(w)
+    np.testing.assert_allclose(b1, y.mean() - x.mean(0) @ w1, rtol=1e-9)  # the intercept is not penalised
+
+
+def test_refit_critic_changes_only_the_head_and_lowers_the_critic_error(data_dir, tmp_path):
+    from checkpoints_port import load_policy
+    from experiments import critic_check, pretrain as cli
+    from jaxnav import critic_fit
+    out = tmp_path / "refit"
+    assert cli.main(["refit-critic", "--data", str(data_dir), "--policy", "random:tiny:0", "--out", str(out),
+                     "--samples", "8", "--ridge", "0.001", "--collision-radius", "0.1"]) == 0
+    cfg, new = load_policy(out)
+    old = pretrain.init_params(CFG, jax.random.key(0))
+    assert cfg == CFG
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), {k: v for k, v in old.items() if k != "critic_head"},
+                        {k: v for k, v in new.items() if k != "critic_head"})
+    assert all(jax.tree.leaves(same))
+    label_cfg = pretrain.PretrainConfig(collision_radius=0.1)
+    rcfg = critic_fit.RefitConfig(samples=8, ridge=0.001)
+    feats, labels = critic_fit.pairs(old, CFG, *pretrain.load_dataset(data_dir), label_cfg, rcfg)
+    assert feats.shape == (8, 2, CFG.token_dim) and labels.shape == (8, 2)
+    w, b = critic_fit.ridge_fit(feats.reshape(-1, feats.shape[-1]), labels.ravel(), 0.001)
+    np.testing.assert_allclose(np.asarray(new["critic_head"]["kernel"])[:, 0], w, rtol=1e-5, atol=1e-6)
+    record = json.loads((out / "training.json").read_text())["critic_refit"]
+    assert record["rows"] == 16 and record["mse_after"] < record["mse_before"]
+    assert critic_check.training_label(str(out))[0].collision_radius == 0.1
+
+
 def test_auc_of_low_critic_values_hand_checked():
     from experiments.critic_check import auc_low_flags
     positive = np.array([True, False, True, False])

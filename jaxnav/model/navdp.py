@@ -165,14 +165,18 @@ class NavDP(nn.Module):
         h = self.decoder.decode(self.embed_actions(x), kvs, self_bias=causal_bias(self.cfg.predict_size))
         return self.action_head(self.layernorm(h))
 
-    def critic(self, x, static_kv):
-        """Critic value of actions x [..., T, 3]: attends to the memory tokens only -> [...].
+    def critic_features(self, x, static_kv):
+        """What ``critic_head`` reads for actions x [..., T, 3]: the token mean of the final
+        layernorm of the decoder pass that attends to the memory tokens only -> [..., D].
 
         Equivalent to NavDP's pass with the first four (zero) conditioning tokens masked to -inf.
         """
         kvs = [(k[..., GOAL_TOKENS:, :, :], v[..., GOAL_TOKENS:, :, :]) for k, v in static_kv]
-        h = self.layernorm(self.decoder.decode(self.embed_actions(x), kvs))
-        return self.critic_head(h.mean(axis=-2))[..., 0]
+        return self.layernorm(self.decoder.decode(self.embed_actions(x), kvs)).mean(axis=-2)
+
+    def critic(self, x, static_kv):
+        """Critic value of actions x [..., T, 3] -> [...]."""
+        return self.critic_head(self.critic_features(x, static_kv))[..., 0]
 
     def __call__(self, images, depth, goal, actions, t):
         """Touches every submodule (used by ``init``): noise prediction and critic for point goals."""

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxnav import pretrain
+from jaxnav import pretrain, pretrained
 from jaxnav.config import PolicyConfig
 from jaxnav.fileio import atomic_write_json
 
@@ -81,6 +81,7 @@ def refit_policy(source: str, data_dir, out_dir, label_cfg: pretrain.PretrainCon
     from checkpoints_port.convert import save_converted
     from jaxnav.train import _base_policy
 
+    source = pretrained.resolve(source)
     cfg, params = _base_policy(source)
     data, grids = pretrain.load_dataset(data_dir)
     new, facts = refit(params, cfg, data, grids, label_cfg, rcfg)

@@ -421,21 +421,24 @@ def device_grids(grids: dict) -> dict:
     return {k: jnp.asarray(grids[k]) for k in ("occupied", "clearance", "origin", "resolution")}
 
 
-def critic_candidates(pcfg: PretrainConfig, x0, batch, key, grids):
-    """The critic's training pairs and their labels: the expert actions x0 [B, T, A] and a
-    perturbation of them drawn from ``key`` -> (actions [B, 2, T, A], label [B, 2])."""
+def label_trajectories(pcfg: PretrainConfig, traj, pose, scene, grids):
+    """``critic_label`` of robot-frame trajectories [B, C, T, A] at poses [B, 3] in scenes [B] -> [B, C]."""
     def one(tr, p, s):
         tr = in_place(tr) if pcfg.turns_in_place else tr
         return critic_label(swept(to_world(tr, p), p[:2], pcfg.path_samples), grids["occupied"][s],
                             grids["clearance"][s], grids["origin"][s], grids["resolution"], ROBOT_RADIUS,
                             pcfg.clearance_weight, pcfg.collision_penalty, pcfg.collision_radius)
 
+    return jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, pose, scene)
+
+
+def critic_candidates(pcfg: PretrainConfig, x0, batch, key, grids):
+    """The critic's training pairs and their labels: the expert actions x0 [B, T, A] and a
+    perturbation of them drawn from ``key`` -> (actions [B, 2, T, A], label [B, 2])."""
     noise = pcfg.perturb_scale * jax.random.normal(key, x0.shape)
     noise = noise.at[..., 2].set(0.0)  # the expert's third channel is 0: no expert-or-not shortcut
     cand = jnp.stack([x0, jnp.clip(x0 + noise, -1.0, 1.0)], axis=1)  # [B, 2, T, A]: expert, perturbed
-    traj = actions_to_trajectory(cand)
-    label = jax.vmap(lambda trs, p, s: jax.vmap(lambda tr: one(tr, p, s))(trs))(traj, batch["pose"], batch["scene"])
-    return cand, label
+    return cand, label_trajectories(pcfg, actions_to_trajectory(cand), batch["pose"], batch["scene"], grids)
 
 
 def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):

@@ -352,8 +352,7 @@ def _base_policy(source: str) -> tuple[PolicyConfig, dict]:
     """Parameters named by a policy source: ``random:PRESET:SEED``, ``pretrained:NAME`` (a policy
     shipped in `jaxnav.pretrained`, found wherever the package is installed), a run dir or a
     checkpoint path."""
-    if source.startswith("pretrained:"):
-        source = str(pretrained.path(source.split(":", 1)[1]))
+    source = pretrained.resolve(source)
     if (Path(source) / "run.json").exists():
         return load_run_policy(source)
     if source.startswith("random:"):

@@ -294,3 +294,14 @@ def test_critic_check_reports_hit_rates_and_aucs(data_dir, tmp_path):
     assert r["pairs"] == 5 and r["critic_min"] <= r["critic_median"] and r["label_from"] == "default"
     for w in ("expert", "perturbed"):  # a waypoint inside an occupied cell is also within the half-width
         assert 0.0 <= r[f"hit_rate_centre_{w}"] <= r[f"hit_rate_body_{w}"] <= 1.0
+    assert r["candidates"] == 16 and 0.0 <= r["cand_hit_rate_centre"] <= r["cand_hit_rate_body"] <= 1.0
+    assert 0.0 <= r["picked_hit_rate_body"] <= 1.0 and 0 <= r["mixed_groups_body"] <= 5
+
+
+def test_candidate_figures_hand_checked():
+    from experiments.critic_check import candidate_figures
+    hits = np.array([[True, False, False], [True, True, True]])
+    c = {"critic": np.array([[0.0, -1.0, 1.0], [0.0, 1.0, 2.0]]), "best": np.array([2, 2]), "body": hits, "centre": hits}
+    f = candidate_figures(c)
+    assert f["cand_hit_rate_body"] == pytest.approx(4 / 6) and f["picked_hit_rate_body"] == 0.5
+    assert f["mixed_groups_body"] == 1 and f["cand_auc_body"] == 0.5  # the hit ranks between its two clear peers

@@ -18,3 +18,8 @@ def path(name: str = "navdp_small") -> Path:
         known = sorted(d.name for d in ROOT.iterdir() if (d / "config.json").is_file())
         raise FileNotFoundError(f"no shipped policy {name!r} in {ROOT} (found: {known or 'none'})")
     return p
+
+
+def resolve(source: str) -> str:
+    """A policy source with ``pretrained:NAME`` replaced by that policy's directory."""
+    return str(path(source.split(":", 1)[1])) if source.startswith("pretrained:") else source

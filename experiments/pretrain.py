@@ -52,6 +52,8 @@ def parse(argv=None) -> argparse.Namespace:
     r.add_argument("--out", required=True, help="converted policy directory to write")
     r.add_argument("--samples", type=int, default=RefitConfig.samples)
     r.add_argument("--ridge", type=float, default=RefitConfig.ridge)
+    r.add_argument("--candidates", type=int, default=RefitConfig.candidates,
+                   help="also fit on this many of the policy's own sampled candidates per observation")
     r.add_argument("--seed", type=int, default=RefitConfig.seed)
     r.add_argument("--overwrite", action="store_true")
     _label_flags(r)
@@ -99,7 +101,7 @@ def train(args) -> dict:
 
 def refit_critic(args) -> dict:
     label_cfg = pretrain.PretrainConfig().replace(**_label_overrides(args))
-    rcfg = RefitConfig(samples=args.samples, ridge=args.ridge, seed=args.seed)
+    rcfg = RefitConfig(samples=args.samples, ridge=args.ridge, candidates=args.candidates, seed=args.seed)
     return critic_fit.refit_policy(args.policy, args.data, args.out, label_cfg, rcfg, overwrite=args.overwrite)
 
 

@@ -15,10 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxnav import pretrain, pretrained
+from jaxnav import pretrain, pretrained, sampler
 from jaxnav.config import PolicyConfig
 from jaxnav.fileio import atomic_write_json
 
@@ -31,6 +32,7 @@ class RefitConfig:
     samples: int = 4096  # observations drawn (with replacement); each gives an expert and a perturbed pair
     batch: int = 64
     ridge: float = 0.01  # weight on |w|^2, per row
+    candidates: int = 0  # the policy's own sampled candidates per observation, added as rows
     seed: int = 0
 
 
@@ -44,15 +46,39 @@ def ridge_fit(x, y, ridge: float):
     return w, my - mx @ w
 
 
+def _make_rows(cfg: PolicyConfig, label_cfg: pretrain.PretrainConfig, rcfg: RefitConfig):
+    """Jitted ``rows(params, batch, key, grids) -> (head inputs [B, C, D], labels [B, C])``: the
+    expert and perturbed pair, then ``rcfg.candidates`` of the policy's own samples."""
+    pcfg = label_cfg.replace(batch=rcfg.batch, seed=rcfg.seed)
+    pair_rows = pretrain.make_critic_check(cfg, pcfg, features=True)
+
+    @jax.jit
+    def rows(params, batch, key, grids):
+        feats, labels = pair_rows(params, batch, key, grids)
+        if not rcfg.candidates:
+            return feats, labels
+        obs = pretrain._observation(batch, cfg)
+        s = sampler.sample(params, cfg, obs, sampler.draw_noise(jax.random.fold_in(key, 1), cfg, rcfg.batch,
+                                                                rcfg.candidates))
+        static = pretrain.static_kv(params, cfg, obs, pcfg.precision)
+        cand_feats = sampler.critic_features(params, cfg, s.actions, static, pcfg.precision)
+        cand_labels = pretrain.label_trajectories(pcfg, pretrain.actions_to_trajectory(s.actions), batch["pose"],
+                                                  batch["scene"], grids)
+        return jnp.concatenate([feats, cand_feats], 1), jnp.concatenate([labels, cand_labels], 1)
+
+    return rows
+
+
 def pairs(params, cfg: PolicyConfig, data: dict, grids: dict, label_cfg: pretrain.PretrainConfig,
           rcfg: RefitConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Head inputs [N, 2, D] and labels [N, 2] of ``rcfg.samples`` drawn observations."""
-    check = pretrain.make_critic_check(cfg, label_cfg.replace(batch=rcfg.batch, seed=rcfg.seed), features=True)
+    """Head inputs [N, C, D] and labels [N, C] of ``rcfg.samples`` drawn observations (C = 2 +
+    ``rcfg.candidates``: expert, perturbed, the policy's own)."""
+    rows = _make_rows(cfg, label_cfg, rcfg)
     dgrids = pretrain.device_grids(grids)
     feats, labels = [], []
     for step in tqdm(range(-(-rcfg.samples // rcfg.batch)), desc="critic features"):
-        f, y = check(params, pretrain.batch_at(data, step, rcfg.batch, rcfg.seed),
-                     jax.random.fold_in(jax.random.key(rcfg.seed), step), dgrids)
+        f, y = rows(params, pretrain.batch_at(data, step, rcfg.batch, rcfg.seed),
+                    jax.random.fold_in(jax.random.key(rcfg.seed), step), dgrids)
         feats.append(np.asarray(f))
         labels.append(np.asarray(y))
     return np.concatenate(feats)[: rcfg.samples], np.concatenate(labels)[: rcfg.samples]

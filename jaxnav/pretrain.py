@@ -473,17 +473,22 @@ def make_loss(cfg: PolicyConfig, pcfg: PretrainConfig):
     return loss
 
 
+def static_kv(params, cfg: PolicyConfig, obs: sampler.Observation, precision: str = "float32"):
+    """The decoder's conditioning keys and values of point-goal observations."""
+    memory, goal = sampler.encode(params, cfg, obs, "pointgoal", precision)
+    return NavDP(cfg, dtype=sampler.PRECISIONS[precision][0]).apply({"params": params}, goal, memory,
+                                                                    method=NavDP.static_cond_kv)
+
+
 def make_critic_check(cfg: PolicyConfig, pcfg: PretrainConfig, features: bool = False):
     """Jitted ``check(params, batch, key, grids) -> (critic, label)``, [B, 2] each (expert,
     perturbed): the pairs the loss of ``make_loss`` fits, with the same perturbation per key.
     features=True returns what ``critic_head`` reads ([B, 2, D]) in place of the critic."""
-    model = NavDP(cfg, dtype=sampler.PRECISIONS[pcfg.precision][0])
     head_input = sampler.critic_features if features else sampler.score
 
     @jax.jit
     def check(params, batch, key, grids):
-        memory, goal = sampler.encode(params, cfg, _observation(batch, cfg), "pointgoal", pcfg.precision)
-        static = model.apply({"params": params}, goal, memory, method=NavDP.static_cond_kv)
+        static = static_kv(params, cfg, _observation(batch, cfg), pcfg.precision)
         x0 = trajectory_to_actions(batch["trajectory"])
         cand, label = critic_candidates(pcfg, x0, batch, jax.random.split(key, 3)[2], grids)
         return head_input(params, cfg, cand, static, pcfg.precision), label

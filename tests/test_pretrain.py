@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 
-from jaxnav import config, diffusion, pretrain, pretrained
+from jaxnav import config, diffusion, pretrain
 from jaxnav.envs import load_scene
 from mjx_envs import expert
 from mjx_envs.scene.grid import occupancy
@@ -234,7 +234,9 @@ def test_turn_commands_are_labelled_where_the_robot_stands():
 def test_recorded_configs_keep_the_label_they_were_trained_with(tmp_path):
     from experiments import critic_check
     assert critic_check.training_label(str(tmp_path)) == (pretrain.PretrainConfig(), "default")
-    shipped, source = critic_check.training_label(str(pretrained.path()))  # recorded before the label fields
+    old = {k: v for k, v in dataclasses.asdict(pretrain.small()).items() if k not in pretrain.SHIPPED_LABEL}
+    (tmp_path / "training.json").write_text(json.dumps({"pretrain": old}))  # recorded before the label fields
+    shipped, source = critic_check.training_label(str(tmp_path))
     assert (shipped.collision_radius, shipped.turns_in_place, shipped.path_samples) == (0.0, False, 0)
     assert source.endswith("training.json") and shipped.steps == 6000
     today = dataclasses.asdict(pretrain.small())
@@ -259,7 +261,7 @@ def test_refit_critic_changes_only_the_head_and_lowers_the_critic_error(data_dir
     from jaxnav import critic_fit
     out = tmp_path / "refit"
     assert cli.main(["refit-critic", "--data", str(data_dir), "--policy", "random:tiny:0", "--out", str(out),
-                     "--samples", "8", "--ridge", "0.001", "--collision-radius", "0.1"]) == 0
+                     "--samples", "8", "--ridge", "0.001", "--candidates", "2", "--collision-radius", "0.1"]) == 0
     cfg, new = load_policy(out)
     old = pretrain.init_params(CFG, jax.random.key(0))
     assert cfg == CFG
@@ -267,13 +269,13 @@ def test_refit_critic_changes_only_the_head_and_lowers_the_critic_error(data_dir
                         {k: v for k, v in new.items() if k != "critic_head"})
     assert all(jax.tree.leaves(same))
     label_cfg = pretrain.PretrainConfig(collision_radius=0.1)
-    rcfg = critic_fit.RefitConfig(samples=8, ridge=0.001)
+    rcfg = critic_fit.RefitConfig(samples=8, ridge=0.001, candidates=2)
     feats, labels = critic_fit.pairs(old, CFG, *pretrain.load_dataset(data_dir), label_cfg, rcfg)
-    assert feats.shape == (8, 2, CFG.token_dim) and labels.shape == (8, 2)
+    assert feats.shape == (8, 4, CFG.token_dim) and labels.shape == (8, 4)  # expert, perturbed, 2 sampled
     w, b = critic_fit.ridge_fit(feats.reshape(-1, feats.shape[-1]), labels.ravel(), 0.001)
     np.testing.assert_allclose(np.asarray(new["critic_head"]["kernel"])[:, 0], w, rtol=1e-5, atol=1e-6)
     record = json.loads((out / "training.json").read_text())["critic_refit"]
-    assert record["rows"] == 16 and record["mse_after"] < record["mse_before"]
+    assert record["rows"] == 32 and record["mse_after"] < record["mse_before"]
     assert critic_check.training_label(str(out))[0].collision_radius == 0.1
 
 

@@ -5,9 +5,10 @@
 # disjoint from the GRPO training pool 0-7 and the held-out 100-103), one env per scene,
 # 400 ticks (40 s) each; then `small` pretraining (seed 0) for at most TRAIN_MINUTES. Run again
 # with the same WORK_DIR (e.g. in the next device call) to skip collection and resume training.
-# The critic's label is the current default (a waypoint within 0.25 m of an obstacle is a hit; turn
-# commands are labelled where the robot stands); the shipped checkpoint was made before that, with
-# the equivalent of --collision-radius 0 --turns-as-paths.
+# The critic's label is the current default (a point within 0.25 m of an obstacle along the path swept
+# from the robot is a hit; turn commands are labelled where the robot stands); the shipped checkpoint was
+# pretrained before that, with the equivalent of --collision-radius 0 --turns-as-paths --path-samples 0,
+# and its critic head was re-fitted afterwards (refit-critic, see its model card).
 set -euo pipefail
 work=${1:?usage: $0 WORK_DIR [TRAIN_MINUTES]}
 minutes=${2:-5}

@@ -11,9 +11,11 @@ fi
 export PYTHONPATH=/tmp/site:$PWD$PYTHONPATH_TAIL PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache XLA_PYTHON_CLIENT_PREALLOCATE=false
 # a compilation cache brought back by an earlier call (same card kind and jax version hit it)
-if [ -f .whl/cache/jaxcache.tgz ]; then mkdir -p /tmp/jaxcache && tar xzf .whl/cache/jaxcache.tgz -C /tmp && echo "jax cache: $(ls /tmp/jaxcache | wc -l) entries carried"; fi
+# (jaxcache.tgz, or its pieces jaxcache.tgz.00, .01, ... as pack_cache returns a larger one)
+if ls .whl/cache/jaxcache.tgz* > /dev/null 2>&1; then mkdir -p /tmp/jaxcache && cat .whl/cache/jaxcache.tgz* | tar xz -C /tmp && echo "jax cache: $(ls /tmp/jaxcache | wc -l) entries carried"; fi
 python -c "import jax, mujoco, mujoco.mjx, trimesh, matplotlib, jaxnav, mjx_envs; print('jax', jax.__version__, jax.devices())"
 [ -d .whl/hf ] && python -c "import diffusers, torch; print('diffusers', diffusers.__version__, 'torch', torch.__version__)"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-# call at the end of a job: the cache back to this machine if it fits one returned file
-pack_cache() { tar czf /tmp/jaxcache.tgz -C /tmp jaxcache && s=$(stat -c %s /tmp/jaxcache.tgz) && echo "jax cache: $(ls /tmp/jaxcache | wc -l) entries, $s bytes" && [ "$s" -lt 16000000 ] && cp /tmp/jaxcache.tgz $OUT/; }
+# call at the end of a job: the cache back to this machine, in pieces of 15 MB (a returned file
+# holds at most 16 MiB) if it fits 3 of them
+pack_cache() { tar czf /tmp/jaxcache.tgz -C /tmp jaxcache && s=$(stat -c %s /tmp/jaxcache.tgz) && echo "jax cache: $(ls /tmp/jaxcache | wc -l) entries, $s bytes" && [ "$s" -lt 45000000 ] && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.; }

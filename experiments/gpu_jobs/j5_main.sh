@@ -1,6 +1,6 @@
 source experiments/gpu_jobs/env.sh
 # carry runs/main (unpacked from the previous call's run.tgz) when a GRPO run is in progress on a
-# cold machine, and .whl/cache/jaxcache.tgz (the previous call's jaxcache.tgz) to skip compilations.
+# cold machine, and .whl/cache/ (the previous call's jaxcache.tgz.NN pieces) to skip compilations.
 # On a still-warm machine carry no runs/main: the one there (buffer + collection snapshot) goes
 # on mid-iteration, a carried one would replace it.
 mkdir -p runs/main

@@ -26,6 +26,8 @@ def parse(argv=None):
     ap.add_argument("--runs", default=str(ROOT.parent / "runs" / "main"), help="GRPO run directories (checkpoints; not kept)")
     ap.add_argument("--max-minutes", type=float, help="run: start no job after this; a GRPO run stops at it (mid-iteration: snapshotted, resumed on the same machine)")
     ap.add_argument("--max-jobs", type=int, help="run: stop after completing this many jobs")
+    ap.add_argument("--pretrained-only", action="store_true", help="run: the pretrained policy's evaluations "
+                    "alone, skipping the GRPO runs and their evaluations")
     ap.add_argument("--eval-precision", help="the evaluations' sampler precision (default: the protocol's); parts "
                     "record it, so parts made with another are run again, never mixed")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
@@ -45,7 +47,8 @@ def main(argv=None) -> int:
     protocol = protocol_of(args)
     if args.command == "run":
         deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
-        finished = main_result.run_pending(protocol, args.results, args.runs, deadline, args.max_jobs)
+        finished = main_result.run_pending(protocol, args.results, args.runs, deadline, args.max_jobs,
+                                               args.pretrained_only)
         print(f"{len(finished)} job(s) completed this call")
     if args.command in ("run", "status"):
         for job in main_result.jobs(protocol):

@@ -192,22 +192,24 @@ def eval_estimate(log: list[dict], job: Job) -> float:
 
 
 def run_pending(p: Protocol, results, runs, deadline: float | None = None,
-                max_jobs: int | None = None) -> list[Job]:
+                max_jobs: int | None = None, pretrained_only: bool = False) -> list[Job]:
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``) or
-    ``max_jobs`` have completed; returns the jobs completed. An evaluation runs in saved parts
+    ``max_jobs`` have completed; returns the jobs completed. ``pretrained_only`` runs the
+    pretrained policy's evaluations alone (no GRPO run, so they need no long call). An evaluation runs in saved parts
     (`evaluate.evaluate`): it starts, or goes on, only while its next part's estimate
     (`eval_estimate`, from ``results/jobs.jsonl``) would end in time; a GRPO run stops at the deadline (mid-iteration:
     `train.Trainer.run`) and ends the call when it does (its evaluations need it). ``results``
     is locked meanwhile, so a second call there is refused (`DirectoryBusy`)."""
     with directory_lock(results, "main-result run"):
-        return _run_pending(p, Path(results), Path(runs), deadline, max_jobs)
+        return _run_pending(p, Path(results), Path(runs), deadline, max_jobs, pretrained_only)
 
 
-def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None, max_jobs: int | None) -> list[Job]:
+def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None, max_jobs: int | None,
+                 pretrained_only: bool) -> list[Job]:
     log = results / "jobs.jsonl"
     completed = []
     for job in jobs(p):
-        if done(p, job, results, runs):
+        if (pretrained_only and (job.kind, job.policy) != ("eval", "pretrained")) or done(p, job, results, runs):
             continue
         if max_jobs is not None and len(completed) >= max_jobs:
             break

@@ -28,7 +28,9 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     results, runs = tmp_path / "results", tmp_path / "runs"
     assert main_result.run_pending(TINY, results, runs, deadline=time.monotonic() - 1) == []  # no time: nothing
     assert [j.kind for j in main_result.run_pending(TINY, results, runs, max_jobs=1)] == ["eval"]
-    done = main_result.run_pending(TINY, results, runs)
+    only = main_result.run_pending(TINY, results, runs, pretrained_only=True)  # the GRPO run and its evaluations skipped
+    assert [str(j) for j in only] == ["evaluate pretrained on cluttered-easy/b seed 7"]
+    done = only + main_result.run_pending(TINY, results, runs)
     assert [j.kind for j in done] == ["eval", "train", "eval", "eval"]
     assert main_result.run_pending(TINY, results, runs) == []  # all done: nothing runs again
     shutil.rmtree(runs)  # not kept across sessions: a run whose evaluations are done is not redone

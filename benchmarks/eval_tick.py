@@ -73,7 +73,7 @@ def bench(policy: str, scenes: str, episodes: int, precision: str, ticks: int, t
     sample = jax.jit(lambda p, o, z: sampler.sample(p, pcfg, policy_observation(o, pcfg), z, precision=precision))
     env_step = jax.jit(lambda s: jax.vmap(pg.step)(s, jnp.broadcast_to(AHEAD, (n, *AHEAD.shape))))
     every = jnp.arange(n)
-    parts = {"tick": lambda: step(params, states, key, every), "sampler": lambda: sample(params, states.obs, noise),
+    parts = {"tick": lambda: step(params, states, evaluate.draw_part_noise(key, pcfg, n, every)), "sampler": lambda: sample(params, states.obs, noise),
              "env step": lambda: env_step(states)}
     out = {"envs": n, "device": device.device_kind, **{k: _seconds(fn, ticks) for k, fn in parts.items()}}
     if trace:

@@ -37,7 +37,8 @@ def critic_range(params, pcfg, scene: str, episodes: int, ticks: int, seed: int)
     k_reset, k_ticks = jax.random.split(jax.random.key(seed))
     states, best, worst = reset(jax.random.split(k_reset, episodes), scenes, eps), [], []
     for t in tqdm(range(ticks), desc="ticks", leave=False):
-        states, s = step(params, states, jax.random.fold_in(k_ticks, t), np.arange(episodes))
+        noise = evaluate.draw_part_noise(jax.random.fold_in(k_ticks, t), pcfg, episodes, np.arange(episodes))
+        states, s = step(params, states, noise)
         critic = np.asarray(s.critic)
         best.append(critic.max(1))
         worst.append(critic.min(1))

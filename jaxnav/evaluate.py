@@ -68,17 +68,16 @@ class EvalConfig:
     chunk_envs: int | None = None  # envs per resumable part of a seed's evaluation (None: all at once)
 
 
-def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env, n: int):
-    """Jitted ``step(params, states, key, idx) -> (states, samples)`` for the envs ``idx`` of all
-    ``n``: sample (env i's noise is row i of one draw for all n, whichever batch it runs in), pick
-    by NavDP's rule, act."""
+def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env):
+    """Jitted ``step(params, states, noise) -> (states, samples)``: sample with ``noise`` (the
+    envs' rows of `draw_part_noise`), pick by NavDP's rule, act. Nothing in it depends on the
+    scenes or on how many envs the evaluation has, so every evaluation of one scene family and
+    batch size shares one compiled program (and the persistent compilation cache hits)."""
 
     @jax.jit
-    def step(params, states, key, idx):
-        obs = states.obs
-        full = sampler.draw_noise(key, policy_cfg, n, policy_cfg.num_samples)
-        noise = sampler.Noise(full.init[idx], full.steps[:, idx])
-        s = sampler.sample(params, policy_cfg, policy_observation(obs, policy_cfg), noise, precision=cfg.precision)
+    def step(params, states, noise):
+        s = sampler.sample(params, policy_cfg, policy_observation(states.obs, policy_cfg), noise,
+                           precision=cfg.precision)
         if cfg.stop_threshold is None:
             chosen = jnp.take_along_axis(s.trajectories, s.best[:, None, None, None], axis=1)[:, 0]
         else:
@@ -86,6 +85,14 @@ def make_policy_step(policy_cfg: PolicyConfig, cfg: EvalConfig, env, n: int):
         return env.step(states, chosen), s
 
     return step
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def draw_part_noise(key, policy_cfg: PolicyConfig, n: int, idx) -> sampler.Noise:
+    """The sampling noise of envs ``idx`` of all ``n`` at one tick: env i's is row i of one draw
+    for all n, whichever batch it runs in."""
+    full = sampler.draw_noise(key, policy_cfg, n, policy_cfg.num_samples)
+    return sampler.Noise(full.init[idx], full.steps[:, idx])
 
 
 @jax.jit
@@ -109,7 +116,7 @@ def _cached_setup(policy_cfg: PolicyConfig, specs: tuple[str, ...], cfg: EvalCon
     episodes = jax.tree.map(lambda x: x.reshape(n, *x.shape[2:]), pools)
     pg = task.PointGoal(template, task.PointGoalConfig(max_time=cfg.max_episode_time))
     env = wrappers.VmapWrapper(pg)
-    return pg, scenes, episodes, jax.jit(env.reset), make_policy_step(policy_cfg, cfg, env, n)
+    return pg, scenes, episodes, jax.jit(env.reset), make_policy_step(policy_cfg, cfg, env)
 
 
 def batch_sizes(n: int, min_batch: int) -> list[int]:
@@ -134,21 +141,23 @@ def _scatter(full, idx, part):
 class _Packer:
     """Runs the step on the envs still going, packed into the smallest of ``batch_sizes`` that holds
     them; each smaller batch's program is compiled in the background from the start. Done envs fill
-    the spare slots (a done env's step leaves it unchanged)."""
+    the spare slots (a done env's step leaves it unchanged). ``noise(key, env_ids)`` gives the
+    envs' sampling noise; env ids are ``offset`` + index in ``states``."""
 
-    def __init__(self, step, params, states, key, sizes, offset: int = 0):
-        self.step, self.full, self.idx, self.offset = step, states, np.arange(sizes[0]), offset
+    def __init__(self, step, noise, params, states, key, sizes, offset: int = 0):
+        self.step, self.noise, self.full, self.idx, self.offset = step, noise, states, np.arange(sizes[0]), offset
         self.live, self.sizes = states, sizes
         self.pool = ThreadPoolExecutor(max_workers=2)
         self.programs = {b: self.pool.submit(self._compile, params, states, key, b) for b in sizes[1:]}
 
     def _compile(self, params, states, key, b):
-        return self.step.lower(params, _gather(states, np.arange(b)), key, self.offset + np.arange(b)).compile()
+        noise = jax.eval_shape(self.noise, key, self.offset + np.arange(b))
+        return self.step.lower(params, _gather(states, np.arange(b)), noise).compile()
 
     def __call__(self, params, key):
         b = len(self.idx)
         run = self.step if b == self.sizes[0] else self.programs[b].result()
-        self.live, samples = run(params, self.live, key, self.offset + self.idx)
+        self.live, samples = run(params, self.live, self.noise(key, self.offset + self.idx))
         return samples
 
     def repack(self, done: np.ndarray) -> None:
@@ -186,7 +195,8 @@ def run_episodes(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed:
     states = jax.device_put(reset(jax.random.split(k_reset, n)[envs.start:envs.stop], part(scenes), part(episodes)),
                             device)
     max_ticks = int(round(cfg.max_episode_time / pg.cfg.tick))
-    packer = _Packer(step, params, states, jax.random.fold_in(k_ticks, 0), batch_sizes(len(envs), cfg.min_batch),
+    noise = lambda key, ids: draw_part_noise(key, policy_cfg, n, ids)
+    packer = _Packer(step, noise, params, states, jax.random.fold_in(k_ticks, 0), batch_sizes(len(envs), cfg.min_batch),
                      envs.start)
     shots = []
     for t in tqdm(range(max_ticks), desc=f"eval seed {seed}", leave=False):
@@ -294,6 +304,13 @@ def _saved_part(path: Path, made_by: dict) -> dict | None:
     return part if part["made_by"] == made_by else None
 
 
+def _run_part(params, policy_cfg: PolicyConfig, specs, cfg: EvalConfig, seed: int, pictures, envs: range):
+    """`run_episodes` over ``envs``; a part shorter than ``cfg.chunk_envs`` runs as the last
+    ``chunk_envs`` envs, its own records kept, so that all parts share one batch size and program."""
+    run = range(max(0, envs.stop - cfg.chunk_envs), envs.stop) if cfg.chunk_envs else envs
+    return run_episodes(params, policy_cfg, specs, cfg, seed, pictures, run)[envs.start - run.start:]
+
+
 def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, out_dir,
              deadline: float | None = None) -> dict | None:
     """Runs every seed, writes ``episodes.json``, ``summary.json`` and ``summary.md`` to ``out_dir``.
@@ -322,7 +339,7 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
                 return None
             t0 = time.monotonic()
             pictures = out_dir if cfg.pictures and envs.start == 0 else None
-            part = run_episodes(params, policy_cfg, specs, cfg, seed, pictures, envs)
+            part = _run_part(params, policy_cfg, specs, cfg, seed, pictures, envs)
             took = round(time.monotonic() - t0, 1)
             if cfg.chunk_envs:
                 path.parent.mkdir(exist_ok=True)

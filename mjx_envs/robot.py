@@ -29,6 +29,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mjx_envs.scene.core import empty_scene
+
 
 @dataclasses.dataclass(frozen=True)
 class RobotSpec:
@@ -93,7 +95,7 @@ def obstacle_geoms(scene):
 class Physics:
     """MJX physics of the base, shared by every scene of one family (same padded sizes)."""
 
-    model: mjx.Model  # built from a padded template scene; obstacle geoms replaced per env
+    model: mjx.Model  # every obstacle slot parked; a scene's obstacle geoms are placed per env
     spec: RobotSpec
     substeps: int  # physics steps per control period
     obstacle_adr: int  # geom id of box_0; boxes then cylinders are contiguous
@@ -101,11 +103,13 @@ class Physics:
 
     @classmethod
     def build(cls, template, spec: RobotSpec = DINGO, period: float = 0.1) -> "Physics":
-        """Compiles the model of ``template`` (any scene of the family, numpy leaves); ``step``
-        then advances ``period`` seconds."""
+        """Compiles the model for scenes of ``template``'s padded sizes (any scene of the family):
+        every obstacle slot parked, as `model_for` places a scene's obstacles per env, so that the
+        model, and every program it is traced into, is the same for all scenes of those sizes;
+        ``step`` then advances ``period`` seconds."""
         from mjx_envs.mjcf import scene_xml
 
-        m = mujoco.MjModel.from_xml_string(scene_xml(template, pad=True, mesh=False, spec=spec))
+        m = mujoco.MjModel.from_xml_string(scene_xml(empty_scene(*template.sizes), pad=True, mesh=False, spec=spec))
         gid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
         nb, nc, _ = template.sizes
         adr = gid("box_0") if nb else gid("cyl_0")

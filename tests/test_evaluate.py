@@ -64,14 +64,19 @@ def test_packing_the_running_episodes_changes_no_episode(tmp_path, monkeypatch):
 
 
 def test_an_evaluation_in_parts_resumes_after_the_saved_ones(tmp_path, monkeypatch):
-    """Parts of one env each give the episodes of one batch of both; a call reuses the parts saved
-    by the same settings and policy, runs the missing ones, and stops at its deadline."""
+    """Parts of two envs give the episodes of one batch of all three (the short last part runs as
+    the last two envs, keeping its own record); a call reuses the parts saved by the same settings
+    and policy, runs the missing ones, and stops at its deadline."""
     specs, params = ("cluttered-easy:0",), init_params(tiny(), jax.random.key(0))
-    cfg = evaluate.EvalConfig(episodes_per_scene=2, max_episode_time=1.0, pictures=0, chunk_envs=1)
-    whole = evaluate.run_episodes(params, tiny(), specs, evaluate.EvalConfig(episodes_per_scene=2, max_episode_time=1.0), 5)
+    cfg = evaluate.EvalConfig(episodes_per_scene=3, max_episode_time=1.0, pictures=0, chunk_envs=2)
+    whole = evaluate.run_episodes(params, tiny(), specs, evaluate.EvalConfig(episodes_per_scene=3, max_episode_time=1.0), 5)
+    ran = []
+    run = evaluate.run_episodes
+    monkeypatch.setattr(evaluate, "run_episodes", lambda *a: ran.append(a[-1]) or run(*a))
     summary = evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path)
     parts = sorted(p.name for p in (tmp_path / "parts").glob("*.json"))
-    assert parts == ["seed5-envs0-1.json", "seed5-envs1-2.json"] and summary["episodes"] == 2
+    assert parts == ["seed5-envs0-2.json", "seed5-envs2-3.json"] and summary["episodes"] == 3
+    assert ran == [range(0, 2), range(1, 3)]  # one batch size for all parts
     records = json.loads((tmp_path / "episodes.json").read_text())
     for a, b in zip(records, whole, strict=True):
         assert a.keys() == b.keys()
@@ -79,20 +84,34 @@ def test_an_evaluation_in_parts_resumes_after_the_saved_ones(tmp_path, monkeypat
             assert a[k] == pytest.approx(b[k], abs=1e-4), k  # batch-size effects only
     assert summary["seconds"] == pytest.approx(sum(evaluate.part_seconds(tmp_path)))
 
-    ran = []
-    run = evaluate.run_episodes
-    monkeypatch.setattr(evaluate, "run_episodes", lambda *a: ran.append(a[-1]) or run(*a))
+    ran.clear()
     (tmp_path / "summary.json").unlink()
-    (tmp_path / "parts" / "seed5-envs1-2.json").unlink()
+    (tmp_path / "parts" / "seed5-envs2-3.json").unlink()
     assert evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path, deadline=time.monotonic() - 1) is None
     assert ran == [] and not (tmp_path / "summary.json").exists()  # past its deadline: no part starts
     evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path)
-    assert ran == [range(1, 2)] and json.loads((tmp_path / "episodes.json").read_text()) == records
+    assert ran == [range(1, 3)] and json.loads((tmp_path / "episodes.json").read_text()) == records
     other = init_params(tiny(), jax.random.key(1))  # another policy's parts are not reused
     assert evaluate.evaluate(other, tiny(), specs, [5], cfg, tmp_path)["policy_digest"] != summary["policy_digest"]
-    assert ran == [range(1, 2), range(0, 1), range(1, 2)]
-    with pytest.raises(ValueError, match="not a contiguous, non-empty range of the 2 envs"):
-        run(params, tiny(), specs, cfg, 5, None, range(1, 3))
+    assert ran == [range(1, 3), range(0, 2), range(1, 3)]
+    with pytest.raises(ValueError, match="not a contiguous, non-empty range of the 3 envs"):
+        run(params, tiny(), specs, cfg, 5, None, range(1, 4))
+
+
+def test_one_step_program_serves_every_split_of_a_family():
+    """The policy step lowers to the same program for splits of other scenes and env counts, so
+    that a compilation cache carried between device calls serves every evaluation of the family
+    (the MJX model holds no scene's obstacles; the noise is drawn outside the step)."""
+    cfg, params = evaluate.EvalConfig(episodes_per_scene=2, max_episode_time=1.0), init_params(tiny(), jax.random.key(0))
+    programs = []
+    for specs in (("cluttered-hard:0",), ("cluttered-hard:100", "cluttered-hard:101")):
+        _, scenes, episodes, reset, step = evaluate._setup(tiny(), specs, cfg)
+        n = 2 * len(specs)
+        first = lambda tree: jax.tree.map(lambda x: x[:2], tree)
+        states = reset(jax.random.split(jax.random.key(0), n)[:2], first(scenes), first(episodes))
+        noise = jax.eval_shape(lambda k, i: evaluate.draw_part_noise(k, tiny(), n, i), jax.random.key(1), np.arange(2))
+        programs.append(step.lower(params, states, noise).as_text())
+    assert programs[0] == programs[1]
 
 
 def test_chunks_cover_the_envs_in_order():

@@ -13,7 +13,8 @@ mins=$(python -c "print(($limit - 20) / 60)")
   d=$(ls -td runs/main/*/ 2>/dev/null | head -1)
   if [ -n "$d" ]; then
     top=$(ls "$d/checkpoints" | grep -E '^[0-9]+$' | sort -n | tail -1)
-    tar czf $OUT/run.tgz "$d/run.json" "$d/metrics.jsonl" "$d/checkpoints/$top"
+    files=$(for f in "$d/run.json" "$d/metrics.jsonl" "$d/checkpoints/$top"; do [ -e "$f" ] && [ "$f" != "$d/checkpoints/" ] && echo "$f"; done)
+    tar czf $OUT/run.tgz $files  # what exists: before iteration 0 ends only run.json
   fi
   pack_cache
   ls -la $OUT

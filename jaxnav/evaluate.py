@@ -318,8 +318,9 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
     The summary also records what made it: the settings (`settings`), the policy's digest, the
     device and the seconds its parts took. With ``cfg.chunk_envs`` each part is saved under
     ``out_dir/parts`` as it ends and a later call reuses the parts made with the same settings
-    and policy; given ``deadline`` (``time.monotonic()``) no part starts that the slowest one of
-    this call says would overrun it, and the call then returns None (the evaluation unfinished)."""
+    and policy; given ``deadline`` (``time.monotonic()``) no part starts that the latest one of
+    this call says would overrun it (all parts share one program: only a call's first part can
+    include its compilation), and the call then returns None (the evaluation unfinished)."""
     out_dir = Path(out_dir)
     for spec in specs:
         have = len(load_scene(spec, cfg.episodes_per_scene)[1])
@@ -327,7 +328,7 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
             raise ValueError(f"scene {spec!r} has {have} episodes, fewer than the {cfg.episodes_per_scene} asked for")
     out_dir.mkdir(parents=True, exist_ok=True)
     made_by = {**settings(specs, seeds, cfg), "policy_digest": policy_digest(params)}
-    records, seconds, slowest = [], 0.0, 0.0
+    records, seconds, latest = [], 0.0, 0.0
     for seed in seeds:
         for envs in chunks(len(specs) * cfg.episodes_per_scene, cfg.chunk_envs):
             path = part_path(out_dir, seed, envs)
@@ -335,7 +336,7 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
             if saved is not None:
                 records, seconds = records + saved["records"], seconds + saved["seconds"]
                 continue
-            if deadline is not None and time.monotonic() + 1.1 * slowest > deadline:
+            if deadline is not None and time.monotonic() + 1.1 * latest > deadline:
                 return None
             t0 = time.monotonic()
             pictures = out_dir if cfg.pictures and envs.start == 0 else None
@@ -344,7 +345,7 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
             if cfg.chunk_envs:
                 path.parent.mkdir(exist_ok=True)
                 atomic_write_json(path, {"made_by": made_by, "seconds": took, "records": part})
-            records, seconds, slowest = records + part, seconds + took, max(slowest, took)
+            records, seconds, latest = records + part, seconds + took, took
     summary = {**aggregate(records), **made_by, "device": jax.devices()[0].device_kind, "seconds": round(seconds, 1)}
     atomic_write_json(out_dir / "episodes.json", records)
     atomic_write_text(out_dir / "summary.md", markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))

@@ -2,6 +2,7 @@
 import functools
 import json
 import time
+import types
 
 import jax
 import numpy as np
@@ -96,6 +97,25 @@ def test_an_evaluation_in_parts_resumes_after_the_saved_ones(tmp_path, monkeypat
     assert ran == [range(1, 3), range(0, 2), range(1, 3)]
     with pytest.raises(ValueError, match="not a contiguous, non-empty range of the 3 envs"):
         run(params, tiny(), specs, cfg, 5, None, range(1, 4))
+
+
+def test_a_part_starts_while_the_latest_one_says_it_ends_in_time(tmp_path, monkeypatch):
+    """Only a call's first part compiles (the parts share one program), so after it the latest
+    part, not the slowest, says whether the next one ends before the deadline."""
+    clock, took = [0.0], iter([100.0, 10.0, 10.0, 10.0])
+
+    def part(params, policy_cfg, specs, cfg, seed, pictures, envs):
+        clock[0] += next(took)
+        return [{"scene": specs[0], "episode": e, "seed": seed, "collisions": 0.0, "distance": 0.0, "path_length": 1.0,
+                 "spl": 1.0, "success": 1.0, "time": 1.0, "done": True} for e in envs]
+
+    monkeypatch.setattr(evaluate, "_run_part", part)
+    monkeypatch.setattr(evaluate, "time", types.SimpleNamespace(monotonic=lambda: clock[0]))
+    cfg = evaluate.EvalConfig(episodes_per_scene=4, pictures=0, chunk_envs=1)
+    params = init_params(tiny(), jax.random.key(0))
+    # part 2 starts at 100 (100 + 1.1 x 100 <= 215), part 3 at 110 only by the latest part (1.1 x 10)
+    summary = evaluate.evaluate(params, tiny(), ("cluttered-easy:0",), [5], cfg, tmp_path, deadline=215.0)
+    assert summary is not None and summary["episodes"] == 4 and clock[0] == 130.0
 
 
 def test_one_step_program_serves_every_split_of_a_family():

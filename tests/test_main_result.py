@@ -98,6 +98,15 @@ def test_cli_overrides_the_evaluations_precision_and_nothing_else():
     assert {**vars(picked), "eval_precision": "bf16"} == vars(default)
 
 
+def test_cli_run_passes_pretrained_only(monkeypatch, tmp_path):
+    from experiments.main_result import main
+    seen = []
+    monkeypatch.setattr(main_result, "run_pending", lambda *a: seen.append(a) or [])
+    args = ["run", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "runs"), "--max-jobs", "2"]
+    assert main(args) == 0 and main(args + ["--pretrained-only"]) == 0
+    assert [a[-2:] for a in seen] == [(2, False), (2, True)]
+
+
 def test_no_evaluation_starts_that_the_logged_ones_say_would_overrun(tmp_path):
     results = tmp_path / "results"
     results.mkdir()

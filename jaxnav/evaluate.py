@@ -151,7 +151,7 @@ class _Packer:
         self.programs = {b: self.pool.submit(self._compile, params, states, key, b) for b in sizes[1:]}
 
     def _compile(self, params, states, key, b):
-        noise = jax.eval_shape(self.noise, key, self.offset + np.arange(b))
+        noise = self.noise(key, self.offset + np.arange(b))  # compiles the draw for this batch too
         return self.step.lower(params, _gather(states, np.arange(b)), noise).compile()
 
     def __call__(self, params, key):

@@ -184,7 +184,9 @@ def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | 
 def eval_estimate(log: list[dict], job: Job) -> float:
     """Seconds the next part of an evaluation is expected to take: 1.1 x the slowest part of the
     latest logged evaluation of its family and split (else of any; a record without parts counts
-    when done, as one part), so that a change of the code's speed shows at once; 0 with none logged."""
+    when done, as one part), so that a change of the code's speed shows at once; 0 with none logged.
+    The slowest, as a call's first part compiles its programs unless a carried cache holds them
+    (within an evaluation, later parts start by the latest part's time: `evaluate.evaluate`)."""
     evals = [r for r in log if r["kind"] == "eval" and (r["done"] or r.get("slowest_part"))]
     same = [r for r in evals if (r.get("family"), r.get("split")) == (job.family, job.split)]
     latest = (same or evals)[-1:]

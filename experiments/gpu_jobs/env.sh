@@ -11,11 +11,29 @@ fi
 export PYTHONPATH=/tmp/site:$PWD$PYTHONPATH_TAIL PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache XLA_PYTHON_CLIENT_PREALLOCATE=false
 # a compilation cache brought back by an earlier call (same card kind and jax version hit it)
-# (jaxcache.tgz, or its pieces jaxcache.tgz.00, .01, ... as pack_cache returns a larger one)
-if ls .whl/cache/jaxcache.tgz* > /dev/null 2>&1; then mkdir -p /tmp/jaxcache && cat .whl/cache/jaxcache.tgz* | tar xz -C /tmp && echo "jax cache: $(ls /tmp/jaxcache | wc -l) entries carried"; fi
+# (the pieces jaxcache.tgz.00, .01, ... that pack_cache returns; else an older single jaxcache.tgz)
+pieces=$(ls .whl/cache/jaxcache.tgz.[0-9][0-9] 2>/dev/null || ls .whl/cache/jaxcache.tgz 2>/dev/null)
+if [ -n "$pieces" ]; then mkdir -p /tmp/jaxcache && cat $pieces | tar xz -C /tmp && echo "jax cache: $(ls /tmp/jaxcache | wc -l) entries carried"; fi
 python -c "import jax, mujoco, mujoco.mjx, trimesh, matplotlib, jaxnav, mjx_envs; print('jax', jax.__version__, jax.devices())"
 [ -d .whl/hf ] && python -c "import diffusers, torch; print('diffusers', diffusers.__version__, 'torch', torch.__version__)"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-# call at the end of a job: the cache back to this machine, in pieces of 15 MB (a returned file
-# holds at most 16 MiB) if it fits 3 of them
-pack_cache() { tar czf /tmp/jaxcache.tgz -C /tmp jaxcache && s=$(stat -c %s /tmp/jaxcache.tgz) && echo "jax cache: $(ls /tmp/jaxcache | wc -l) entries, $s bytes" && [ "$s" -lt 45000000 ] && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.; }
+# call at the end of a job: the cache back to this machine in pieces of 15 MB (a returned file
+# holds at most 16 MiB), newest entries first (this call's programs) up to the 27 MB that a
+# later call can carry beside the tree and .whl/core (64 MiB in all)
+pack_cache() {
+  python - <<'PY' && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.
+import os, tarfile
+root, budget = "/tmp/jaxcache", 27_000_000
+size = lambda p: sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(p) for f in fs) if os.path.isdir(p) else os.path.getsize(p)
+kept, used = [], 0
+for name in sorted(os.listdir(root), key=lambda n: -os.path.getmtime(os.path.join(root, n))):
+    n = size(os.path.join(root, name))
+    if used + n <= budget:
+        kept.append(name)
+        used += n
+with tarfile.open("/tmp/jaxcache.tgz", "w:gz") as tar:
+    for name in kept:
+        tar.add(os.path.join(root, name), arcname=os.path.join("jaxcache", name))
+print(f"jax cache: {len(kept)} of {len(os.listdir(root))} entries packed, {used} bytes, {os.path.getsize('/tmp/jaxcache.tgz')} compressed")
+PY
+}

@@ -1,7 +1,9 @@
 """Test-session settings: a persistent XLA compilation cache shared by the tests.
 
 Several tests build the same jitted programs again (new closures over the same config);
-the cache turns their recompilation into a lookup.
+the cache turns their recompilation into a lookup. (Writing an entry once crashed a worker
+inside jaxlib; pyproject's ``--reruns 1 --only-rerun crashed`` gives such a test one more run in a
+fresh worker.)
 """
 import os
 import subprocess

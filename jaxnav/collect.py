@@ -104,6 +104,11 @@ def make_tick(policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.R
 _PROGRAMS: dict = {}
 
 
+def program_fields(cfg: CollectConfig) -> tuple:
+    """The collection settings the reset and tick programs depend on (not the loop's bounds)."""
+    return cfg.num_envs, cfg.max_episode_time, cfg.executed, cfg.precision, cfg.episodes_per_scene
+
+
 class Collector:
     """Builds batched envs for a window of scenes and collects episodes into a buffer.
 
@@ -120,7 +125,7 @@ class Collector:
     def _env(self, scenes: tuple[str, ...]):
         from jaxnav.envs import batched_env, env_scenes
         scene_batch, pools, template = env_scenes(scenes, self.cfg.num_envs, self.cfg.episodes_per_scene, self.sizes)
-        key = (self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg, template.sizes)
+        key = (self.policy_cfg, program_fields(self.cfg), self.reward_cfg, self.grpo_cfg, template.sizes)
         if key not in _PROGRAMS:
             env = batched_env(template, self.cfg.max_episode_time)
             _PROGRAMS[key] = (jax.jit(env.reset), make_tick(self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg, env))

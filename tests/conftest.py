@@ -1,9 +1,11 @@
 """Test-session settings: a persistent XLA compilation cache shared by the tests.
 
 Several tests build the same jitted programs again (new closures over the same config);
-the cache turns their recompilation into a lookup. (Writing an entry once crashed a worker
-inside jaxlib; pyproject's ``--reruns 1 --only-rerun crashed`` gives such a test one more run in a
-fresh worker.)
+the cache turns their recompilation into a lookup. (jaxlib 0.10's CPU ``executable.serialize()``
+segfaulted, in three full runs out of five, writing the entry of a collection tick that only
+``test_a_collection_cut_short_by_max_ticks_says_so`` compiled; that test now runs another test's
+program, so nothing it does writes an entry. xdist cannot rerun a crashed test under
+``--dist loadfile``, and ``--dist worksteal``, which can, ran the suite about twice as slowly.)
 """
 import os
 import subprocess

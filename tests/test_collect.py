@@ -118,7 +118,10 @@ def test_a_collection_cut_short_by_max_ticks_says_so(tmp_path, capsys):
     cfg = train.tiny()
     collect_cfg = dataclasses.replace(cfg.collect, max_ticks=2)
     pcfg = policy_preset(cfg.policy)
-    stats = collect.Collector(pcfg, collect_cfg, cfg.reward, cfg.grpo).collect(
-        init_params(pcfg, jax.random.key(0)), ("cluttered-easy:0",), GroupBuffer(tmp_path, 8), jax.random.key(1))
+    collector = collect.Collector(pcfg, collect_cfg, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
+    scenes = cfg.scenes_for(0)
+    default = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
+    assert collector._env(scenes)[:2] == default._env(scenes)[:2]  # the loop's bounds compile nothing new
+    stats = collector.collect(init_params(pcfg, jax.random.key(0)), scenes, GroupBuffer(tmp_path, 8), jax.random.key(1))
     assert stats["ticks"] == 2 and stats["episodes"] < collect_cfg.episodes
     assert f"max_ticks (2) reached with {stats['episodes']} of {collect_cfg.episodes} episodes" in capsys.readouterr().out

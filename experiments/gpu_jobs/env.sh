@@ -18,13 +18,15 @@ python -c "import jax, mujoco, mujoco.mjx, trimesh, matplotlib, jaxnav, mjx_envs
 [ -d .whl/hf ] && python -c "import diffusers, torch; print('diffusers', diffusers.__version__, 'torch', torch.__version__)"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 # call at the end of a job: the cache back to this machine in pieces of 15 MB (a returned file
-# holds at most 16 MiB), newest entries first (this call's programs) up to the 27 MB that a
-# later call can carry beside the tree and .whl/core (64 MiB in all)
+# holds at most 16 MiB), newest entries first (this call's programs) up to what a later call can
+# carry beside the tree (committed run states included) and .whl/core: 64 MiB in all, 2 MB spare
 pack_cache() {
   python - <<'PY' && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.
 import os, tarfile
-root, budget = "/tmp/jaxcache", 27_000_000
 size = lambda p: sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(p) for f in fs) if os.path.isdir(p) else os.path.getsize(p)
+local = {".git", ".whl", "runs", "__pycache__", ".pytest_cache"}  # not carried (or carried apart: .whl/core)
+tree = sum(size(e.path) for e in os.scandir(".") if e.name not in local and not e.name.endswith(".egg-info"))
+root, budget = "/tmp/jaxcache", 64 * 2**20 - tree - size(".whl/core") - 2_000_000
 kept, used = [], 0
 for name in sorted(os.listdir(root), key=lambda n: -os.path.getmtime(os.path.join(root, n))):
     n = size(os.path.join(root, name))

@@ -1,6 +1,7 @@
 """The main result (pretrained vs GRPO-FT5, seen/unseen, cluttered-hard and home, 3 seeds) as resumable jobs.
 
     python -m experiments.main_result run --max-minutes 9        # the next pending jobs, then stop
+    python -m experiments.main_result run --max-minutes 6 --final-call   # ... the last call on this machine
     python -m experiments.main_result status                      # which jobs are done
     python -m experiments.main_result table --write               # the table into experiments/RESULTS.md
 """
@@ -28,6 +29,9 @@ def parse(argv=None):
     ap.add_argument("--max-jobs", type=int, help="run: stop after completing this many jobs")
     ap.add_argument("--pretrained-only", action="store_true", help="run: the pretrained policy's evaluations "
                     "alone, skipping the GRPO runs and their evaluations")
+    ap.add_argument("--final-call", action="store_true", help="run: no later call on this machine resumes "
+                    "what this one leaves: a GRPO iteration starts only if it would end in time, and the time left "
+                    "after the run stops goes to the pretrained evaluations")
     ap.add_argument("--eval-precision", help="the evaluations' sampler precision (default: the protocol's); parts "
                     "record it, so parts made with another are run again, never mixed")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
@@ -48,7 +52,7 @@ def main(argv=None) -> int:
     if args.command == "run":
         deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
         finished = main_result.run_pending(protocol, args.results, args.runs, deadline, args.max_jobs,
-                                               args.pretrained_only)
+                                           args.pretrained_only, args.final_call)
         print(f"{len(finished)} job(s) completed this call")
     if args.command in ("run", "status"):
         for job in main_result.jobs(protocol):

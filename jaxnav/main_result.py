@@ -147,10 +147,11 @@ def done(p: Protocol, job: Job, results: Path, runs: Path) -> bool:
     return any(r.get("iteration") == last for r in _json_lines(run_dir(runs, job.family, job.seed) / "metrics.jsonl"))
 
 
-def _train(p: Protocol, job: Job, rdir: Path, results: Path, deadline: float | None) -> None:
+def _train(p: Protocol, job: Job, rdir: Path, results: Path, deadline: float | None, whole_iterations: bool) -> None:
     """Runs or resumes the GRPO run; a divergence is recorded (the protocol goes on) instead of raised."""
     try:
-        train.train(p.train_config(job.family, job.seed), rdir, policy=p.policy, resume=True, deadline=deadline)
+        train.train(p.train_config(job.family, job.seed), rdir, policy=p.policy, resume=True, deadline=deadline,
+                    whole_iterations=whole_iterations)
     except train.TrainingDiverged as e:
         iterations = [r["iteration"] for r in _json_lines(rdir / "metrics.jsonl") if "iteration" in r]
         ckpt = Checkpoints(rdir)
@@ -170,10 +171,11 @@ def _fine_tuned_source(p: Protocol, job: Job, results: Path, rdir: Path) -> str:
     return p.policy if info is not None and not info["has_best"] else str(rdir)
 
 
-def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | None = None) -> None:
+def run_job(p: Protocol, job: Job, results: Path, runs: Path, deadline: float | None = None,
+            whole_iterations: bool = False) -> None:
     rdir = run_dir(runs, job.family, job.seed)
     if job.kind == "train":
-        _train(p, job, rdir, Path(results), deadline)
+        _train(p, job, rdir, Path(results), deadline, whole_iterations)
         return
     source = p.policy if job.policy == "pretrained" else _fine_tuned_source(p, job, Path(results), rdir)
     pcfg, params = train._base_policy(source)
@@ -194,20 +196,23 @@ def eval_estimate(log: list[dict], job: Job) -> float:
 
 
 def run_pending(p: Protocol, results, runs, deadline: float | None = None,
-                max_jobs: int | None = None, pretrained_only: bool = False) -> list[Job]:
+                max_jobs: int | None = None, pretrained_only: bool = False, final_call: bool = False) -> list[Job]:
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``) or
     ``max_jobs`` have completed; returns the jobs completed. ``pretrained_only`` runs the
     pretrained policy's evaluations alone (no GRPO run, so they need no long call). An evaluation runs in saved parts
     (`evaluate.evaluate`): it starts, or goes on, only while its next part's estimate
     (`eval_estimate`, from ``results/jobs.jsonl``) would end in time; a GRPO run stops at the deadline (mid-iteration:
-    `train.Trainer.run`) and ends the call when it does (its evaluations need it). ``results``
-    is locked meanwhile, so a second call there is refused (`DirectoryBusy`)."""
+    `train.Trainer.run`) and ends the call when it does (its evaluations need it). ``final_call``
+    (no later call on this machine resumes what it leaves): a GRPO iteration starts only if it
+    would end in time, and once the run stops short the rest of the call goes to the pretrained
+    evaluations, which need no run. ``results`` is locked meanwhile, so a second call there is
+    refused (`DirectoryBusy`)."""
     with directory_lock(results, "main-result run"):
-        return _run_pending(p, Path(results), Path(runs), deadline, max_jobs, pretrained_only)
+        return _run_pending(p, Path(results), Path(runs), deadline, max_jobs, pretrained_only, final_call)
 
 
 def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None, max_jobs: int | None,
-                 pretrained_only: bool) -> list[Job]:
+                 pretrained_only: bool, final_call: bool) -> list[Job]:
     log = results / "jobs.jsonl"
     completed = []
     for job in jobs(p):
@@ -222,7 +227,7 @@ def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None,
         why = stale(p, job, results) if job.kind == "eval" else "not run"
         print(f"-- {job}" + ("" if why == "not run" else f" (again: the results there were {why})"), flush=True)
         t0 = time.monotonic()
-        run_job(p, job, results, runs, deadline)
+        run_job(p, job, results, runs, deadline, whole_iterations=final_call)
         record = {"job": str(job), **dataclasses.asdict(job), "seconds": round(time.monotonic() - t0, 1),
                   "done": done(p, job, results, runs)}
         parts = evaluate.part_seconds(eval_dir(results, job)) if job.kind == "eval" else []
@@ -230,7 +235,10 @@ def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None,
         with log.open("a") as f:
             f.write(json.dumps({**record, **({"slowest_part": max(parts)} if parts else {})}) + "\n")
         if not done(p, job, results, runs):
-            break
+            if not (final_call and job.kind == "train"):
+                break
+            pretrained_only = True  # the run's evaluations wait for it; the pretrained ones do not
+            continue
         completed.append(job)
     return completed
 

@@ -300,16 +300,30 @@ class Trainer:
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record
 
-    def run(self, deadline: float | None = None) -> list[dict]:
+    def _iteration_estimate(self, ran_here: bool) -> float:
+        """Seconds the next iteration (or only its update, when it is collected) is expected to
+        take, from the log: the latest iteration's once one ran in this process (its programs
+        compiled), else the longest logged (a first iteration compiles); 0 with none logged."""
+        key = "update_time_s" if self.pending is not None and self.pending["stats"] is not None else "iteration_s"
+        times = [r[key] for r in self.log.read() if key in r]
+        return (times[-1] if ran_here else max(times)) if times else 0.0
+
+    def run(self, deadline: float | None = None, whole_iterations: bool = False) -> list[dict]:
         """The remaining iterations. With ``deadline`` (``time.monotonic()`` seconds) an iteration
         running at the deadline stops there (its collection snapshotted, or its update left whole
-        for the resume); none starts afresh within ``SNAPSHOT_S`` of it."""
+        for the resume); none starts afresh within ``SNAPSHOT_S`` of it. With ``whole_iterations``
+        (nothing left on this machine will be resumed) none starts, or goes on from a snapshot,
+        unless it would end in time (`_iteration_estimate`)."""
         self.deadline = deadline
         out = []
         for it in tqdm(range(self.start, self.cfg.iterations), desc="GRPO iterations",
                        initial=self.start, total=self.cfg.iterations):
             if self.pending is None and deadline is not None and time.monotonic() + SNAPSHOT_S > deadline:
                 tqdm.write(f"stopping before iteration {it}: too little time left (resume continues)")
+                return out
+            need = self._iteration_estimate(bool(out)) if whole_iterations and deadline is not None else 0.0
+            if need and time.monotonic() + need > deadline:
+                tqdm.write(f"stopping before iteration {it}: it would not end in time (about {need:.0f} s)")
                 return out
             try:
                 out.append(self.iteration(it))
@@ -402,9 +416,9 @@ def trainable_count(cfg: TrainConfig) -> int:
 
 
 def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = False,
-          deadline: float | None = None) -> list[dict]:
+          deadline: float | None = None, whole_iterations: bool = False) -> list[dict]:
     """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run
-    (with ``deadline``, see `Trainer.run`). A resumed run starts from its own policy unless
+    (with ``deadline`` and ``whole_iterations``, see `Trainer.run`). A resumed run starts from its own policy unless
     ``policy`` is given, which must hold the same parameters (`check_resumable`). The run
     directory is locked meanwhile: a second trainer there is refused (`DirectoryBusy`)."""
     with directory_lock(run_dir, "training run"):
@@ -412,7 +426,7 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
         try:
             if resume and not trainer.resume():
                 tqdm.write(f"nothing to resume in {run_dir}: starting fresh")
-            return trainer.run(deadline)
+            return trainer.run(deadline, whole_iterations)
         finally:
             trainer.close()
 

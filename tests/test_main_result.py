@@ -98,13 +98,32 @@ def test_cli_overrides_the_evaluations_precision_and_nothing_else():
     assert {**vars(picked), "eval_precision": "bf16"} == vars(default)
 
 
-def test_cli_run_passes_pretrained_only(monkeypatch, tmp_path):
+def test_cli_run_passes_pretrained_only_and_final_call(monkeypatch, tmp_path):
     from experiments.main_result import main
     seen = []
     monkeypatch.setattr(main_result, "run_pending", lambda *a: seen.append(a) or [])
     args = ["run", "--results", str(tmp_path / "r"), "--runs", str(tmp_path / "runs"), "--max-jobs", "2"]
     assert main(args) == 0 and main(args + ["--pretrained-only"]) == 0
-    assert [a[-2:] for a in seen] == [(2, False), (2, True)]
+    assert main(args + ["--final-call"]) == 0
+    assert [a[-3:] for a in seen] == [(2, False, False), (2, True, False), (2, False, True)]
+
+
+def test_a_final_call_spends_what_a_stopped_run_leaves_on_the_pretrained_evaluations(tmp_path, monkeypatch):
+    from jaxnav import train
+    calls = []
+    monkeypatch.setattr(train, "train", lambda cfg, run_dir, **kw: calls.append((cfg.seed, kw["whole_iterations"])))
+    two_seeds = main_result.Protocol(**{**TINY.__dict__, "seeds": (7, 8)})
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    # an unfinished run ends an ordinary call: its evaluations need it and a later call goes on with it
+    assert [str(j) for j in main_result.run_pending(two_seeds, results, runs)] == [
+        "evaluate pretrained on cluttered-easy/a seed 7", "evaluate pretrained on cluttered-easy/b seed 7"]
+    assert calls == [(7, False)]
+    # a final call asks the run for whole iterations, then goes on past it to the next seed's
+    # pretrained evaluations; it starts no other run (whose work would be split over two runs)
+    assert [str(j) for j in main_result.run_pending(two_seeds, results, runs, final_call=True)] == [
+        "evaluate pretrained on cluttered-easy/a seed 8", "evaluate pretrained on cluttered-easy/b seed 8"]
+    assert calls == [(7, False), (7, True)]
+    assert not any(results.glob("grpo-ft5/**/summary.json"))
 
 
 def test_no_evaluation_starts_that_the_logged_ones_say_would_overrun(tmp_path):

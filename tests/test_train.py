@@ -263,6 +263,33 @@ def test_an_update_that_would_overrun_the_deadline_is_left_for_the_resume():
     train.Trainer._check_update_fits(trainer, 3)
 
 
+def test_the_iteration_estimate_is_the_longest_logged_until_one_ran_here():
+    from types import SimpleNamespace
+    log = [{"iteration_s": 500.0, "update_time_s": 250.0}, {}, {"iteration_s": 300.0, "update_time_s": 150.0}]
+    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), pending=None)
+    estimate = lambda ran_here: train.Trainer._iteration_estimate(trainer, ran_here)
+    assert (estimate(False), estimate(True)) == (500.0, 300.0)  # a first iteration here compiles
+    trainer.pending = {"stats": {"mean_reward": 1.0}}  # collected: only its update is left
+    assert (estimate(False), estimate(True)) == (250.0, 150.0)
+    trainer.pending = {"stats": None}  # a collection snapshot: the whole iteration, to be safe
+    assert estimate(True) == 300.0
+    trainer.log = SimpleNamespace(read=lambda: [])
+    assert estimate(False) == 0.0  # nothing logged: nothing known, the iteration starts
+
+
+def test_whole_iterations_start_none_that_would_not_end_in_time(tiny_run, tmp_path, monkeypatch):
+    """The finished tiny run extended by a third iteration, its log saying an iteration takes 1e6 s."""
+    run_dir, _ = tiny_run
+    shutil.copytree(run_dir, tmp_path, dirs_exist_ok=True)
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps({**l, "iteration_s": 1e6}) + "\n" for l in lines))
+    monkeypatch.setattr(train.Trainer, "iteration", lambda self, it: pytest.fail("an iteration started"))
+    cfg = dataclasses.replace(train.tiny(), iterations=3)
+    assert train.train(cfg, tmp_path, resume=True, deadline=time.monotonic() + 3600, whole_iterations=True) == []
+    monkeypatch.setattr(train.Trainer, "iteration", lambda self, it: {"iteration": it})
+    assert train.train(cfg, tmp_path, resume=True, deadline=time.monotonic() + 3600) == [{"iteration": 2}]
+
+
 def test_runs_that_differ_in_seed_share_the_compiled_scorer():
     cfg = train.tiny()
     other = dataclasses.replace(cfg, seed=cfg.seed + 1, iterations=cfg.iterations + 1)

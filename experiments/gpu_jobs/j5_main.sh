@@ -12,16 +12,12 @@ done
 # usage: bash j5_main.sh [SECONDS [MAIN_RESULT_ARGS...]]: main_result run under timeout SECONDS (default 540)
 limit=${1:-540}; shift
 mins=$(python -c "print(($limit - 20) / 60)")
-( timeout $limit python -m experiments.main_result run --max-minutes $mins "$@"
+source experiments/gpu_jobs/snapshot.sh
+( snapshot_every 60; snapper=$!  # a call cut off by the device time still returns what it finished
+  timeout $limit python -m experiments.main_result run --max-minutes $mins "$@"
+  kill $snapper; wait $snapper
   python -m experiments.main_result status | grep -c '\[x\]'
-  tar czf $OUT/results.tgz experiments/results
-  d=$(ls -td runs/main/*/ 2>/dev/null | head -1)
-  if [ -n "$d" ]; then
-    top=$(ls "$d/checkpoints" | grep -E '^[0-9]+$' | sort -n | tail -1)
-    files=$(for f in "$d/run.json" "$d/metrics.jsonl" "$d/checkpoints/$top"; do [ -e "$f" ] && [ "$f" != "$d/checkpoints/" ] && echo "$f"; done)
-    mkdir -p $OUT/run_state  # copy back into experiments/run_state/ and commit
-    tar czf $OUT/run_state/$(basename "$d").tgz $files  # what exists: before iteration 0 ends only run.json
-  fi
+  snapshot
   pack_cache
   ls -la $OUT
 ) 2>&1 | tee $OUT/main.log | grep -v -i warn | grep -v 'it/s'

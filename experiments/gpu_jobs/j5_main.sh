@@ -17,7 +17,7 @@ source experiments/gpu_jobs/snapshot.sh
   timeout $limit python -m experiments.main_result run --max-minutes $mins "$@"
   kill $snapper; wait $snapper
   python -m experiments.main_result status | grep -c '\[x\]'
-  snapshot
+  snapshot force
   pack_cache
   ls -la $OUT
 ) 2>&1 | tee $OUT/main.log | grep -v -i warn | grep -v 'it/s'

@@ -67,6 +67,12 @@ class TrainConfig:
     def __post_init__(self):
         if self.best_window < 1 or self.best_window % 2 == 0:
             raise ValueError(f"best_window must be a positive odd number (a centred window), got {self.best_window}")
+        if self.grpo.old_logp == "stored" and (self.collect.precision != self.update.precision
+                                               or self.collect.precision.startswith("bf16")):
+            raise ValueError(
+                f"grpo.old_logp='stored' needs the collection and the update to compute alike, not bf16: got "
+                f"collect.precision={self.collect.precision!r}, update.precision={self.update.precision!r} (the "
+                "first ratio would not be 1); make them equal or use old_logp='recomputed'")
 
     def scenes_for(self, iteration: int) -> tuple[str, ...]:
         """The rolling window of iteration ``iteration``."""

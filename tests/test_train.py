@@ -298,3 +298,15 @@ def test_runs_that_differ_in_seed_share_the_compiled_scorer():
     assert train.make_scorer(pcfg, other.collect.precision, other.reward) is scorer
     assert cfg.collect.precision != "float32"
     assert train.make_scorer(pcfg, "float32", cfg.reward) is not scorer  # another precision, another program
+
+
+@pytest.mark.parametrize("collect_p, update_p", [("tf32", "float32"), ("bf16", "bf16"), ("float32", "bf16")])
+def test_stored_log_probs_need_the_collection_and_update_to_compute_alike(collect_p, update_p):
+    base = train.tiny()
+    with pytest.raises(ValueError, match="old_logp='stored'"):
+        dataclasses.replace(base, collect=dataclasses.replace(base.collect, precision=collect_p),
+                            update=dataclasses.replace(base.update, precision=update_p))
+    recomputed = dataclasses.replace(base.grpo, old_logp="recomputed")
+    cfg = dataclasses.replace(base, grpo=recomputed, collect=dataclasses.replace(base.collect, precision=collect_p),
+                              update=dataclasses.replace(base.update, precision=update_p))
+    assert cfg.collect.precision == collect_p

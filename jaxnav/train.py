@@ -157,6 +157,7 @@ class Trainer:
         self.log = MetricsLog(self.run_dir)
         self.best_tree = jax.device_get(_trainable_tree(self.state))
         self.start, self.pending, self.deadline = 0, None, None
+        self.updated_here = False  # an update ran in this process: its programs are compiled
         atomic_write_json(self.run_dir / "run.json", {
             "train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
             "policy_source": policy_source, "policy_digest": policy_digest(params)})
@@ -237,9 +238,9 @@ class Trainer:
             snapshot=lambda p: self._snapshot(it, p), snapshot_s=SNAPSHOT_S, stop=self._past_deadline)
 
     def _check_update_fits(self, it: int) -> None:
-        """After collecting in this call: DeadlineReached if the last update would not end in time
-        (the next call, resuming at the collected stage, starts with it)."""
-        need = max([r.get("update_time_s", 0.0) for r in self.log.read()], default=0.0)
+        """After collecting in this call: DeadlineReached if the update would not end in time
+        (`logged_seconds`; the next call, resuming at the collected stage, starts with it)."""
+        need = logged_seconds(self.log.read(), "update_time_s", self.updated_here)
         if self.deadline is not None and time.monotonic() + need > self.deadline:
             raise DeadlineReached(f"iteration {it} collected; its update (about {need:.0f} s) is left for the resume")
 
@@ -294,6 +295,7 @@ class Trainer:
             self._check_update_fits(it)
         t0 = time.perf_counter()
         record |= self._update(it, keys)
+        self.updated_here = True
         self._set_state(self.best_tree)  # the next iteration starts from the best
         record["iteration_s"] = record["collect_time_s"] + time.perf_counter() - t0  # earlier calls' collecting too
         # the record rides in the checkpoint too, so a kill before the log line loses nothing
@@ -306,13 +308,11 @@ class Trainer:
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record
 
-    def _iteration_estimate(self, ran_here: bool) -> float:
+    def _iteration_estimate(self) -> float:
         """Seconds the next iteration (or only its update, when it is collected) is expected to
-        take, from the log: the latest iteration's once one ran in this process (its programs
-        compiled), else the longest logged (a first iteration compiles); 0 with none logged."""
+        take (`logged_seconds`)."""
         key = "update_time_s" if self.pending is not None and self.pending["stats"] is not None else "iteration_s"
-        times = [r[key] for r in self.log.read() if key in r]
-        return (times[-1] if ran_here else max(times)) if times else 0.0
+        return logged_seconds(self.log.read(), key, self.updated_here)
 
     def run(self, deadline: float | None = None, whole_iterations: bool = False) -> list[dict]:
         """The remaining iterations. With ``deadline`` (``time.monotonic()`` seconds) an iteration
@@ -327,7 +327,7 @@ class Trainer:
             if self.pending is None and deadline is not None and time.monotonic() + SNAPSHOT_S > deadline:
                 tqdm.write(f"stopping before iteration {it}: too little time left (resume continues)")
                 return out
-            need = self._iteration_estimate(bool(out)) if whole_iterations and deadline is not None else 0.0
+            need = self._iteration_estimate() if whole_iterations and deadline is not None else 0.0
             if need and time.monotonic() + need > deadline:
                 tqdm.write(f"stopping before iteration {it}: it would not end in time (about {need:.0f} s)")
                 return out
@@ -345,6 +345,14 @@ class Trainer:
     def close(self) -> None:
         self.ckpt.close()
         self.log.close()
+
+
+def logged_seconds(log: list[dict], key: str, compiled: bool) -> float:
+    """The seconds a logged stage (``key``) is expected to take again: the latest logged once its
+    programs are ``compiled`` in this process, else the longest logged (a first run compiles);
+    0 with none logged."""
+    times = [r[key] for r in log if key in r]
+    return (times[-1] if compiled else max(times)) if times else 0.0
 
 
 def _spread(n: int, k: int) -> np.ndarray:

@@ -253,21 +253,28 @@ def test_an_update_that_would_overrun_the_deadline_is_left_for_the_resume():
     from types import SimpleNamespace
 
     from jaxnav.runlog import DeadlineReached
-    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: [{"update_time_s": 100.0}, {}]),
-                              deadline=time.monotonic() + 50)
+    log = [{"update_time_s": 250.0}, {}, {"update_time_s": 100.0}]
+    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), updated_here=False,
+                              deadline=time.monotonic() + 200)
+    with pytest.raises(DeadlineReached, match="about 250 s"):  # none ran here: the longest (it compiled)
+        train.Trainer._check_update_fits(trainer, 3)
+    trainer.updated_here = True  # one ran here: the latest, 100 s, fits
+    train.Trainer._check_update_fits(trainer, 3)
+    trainer.deadline = time.monotonic() + 50
     with pytest.raises(DeadlineReached, match="about 100 s"):
         train.Trainer._check_update_fits(trainer, 3)
-    trainer.deadline = time.monotonic() + 500
-    train.Trainer._check_update_fits(trainer, 3)  # fits
     trainer.deadline = None
     train.Trainer._check_update_fits(trainer, 3)
 
 
-def test_the_iteration_estimate_is_the_longest_logged_until_one_ran_here():
+def test_the_iteration_estimate_is_the_longest_logged_until_an_update_ran_here():
     from types import SimpleNamespace
     log = [{"iteration_s": 500.0, "update_time_s": 250.0}, {}, {"iteration_s": 300.0, "update_time_s": 150.0}]
-    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), pending=None)
-    estimate = lambda ran_here: train.Trainer._iteration_estimate(trainer, ran_here)
+    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), pending=None, updated_here=False)
+
+    def estimate(updated_here):
+        trainer.updated_here = updated_here
+        return train.Trainer._iteration_estimate(trainer)
     assert (estimate(False), estimate(True)) == (500.0, 300.0)  # a first iteration here compiles
     trainer.pending = {"stats": {"mean_reward": 1.0}}  # collected: only its update is left
     assert (estimate(False), estimate(True)) == (250.0, 150.0)

@@ -133,13 +133,16 @@ class Collector:
 
     def collect(self, params, scenes: tuple[str, ...], buffer, key, desc: str = "collect",
                 start: Progress | None = None, snapshot: Callable[[Progress], None] | None = None,
-                snapshot_s: float = 60.0, stop: Callable[[], bool] | None = None) -> dict:
+                snapshot_s: float = 60.0, stop: Callable[[], bool] | None = None, overlap: bool = True) -> dict:
         """Run until ``cfg.episodes`` episodes finish; returns collection statistics.
 
         ``start`` continues a stopped collection (same params, scenes and key; ``buffer`` loaded
         with the state it was snapshotted with). ``snapshot(progress)`` is called every
         ``snapshot_s`` seconds; when ``stop()`` turns true after a tick, a last snapshot is taken
-        and `DeadlineReached` raised."""
+        and `DeadlineReached` raised. With ``overlap`` each tick is dispatched before the host
+        stores the previous one's groups (the device runs on meanwhile; the last dispatched tick
+        of a collection is discarded); the groups, statistics and snapshots are those of
+        ``overlap=False``, which waits for each tick's storing (the benchmark's baseline)."""
         cfg = self.cfg
         reset, tick, scene_batch, pools = self._env(tuple(scenes))
         # Params and env state committed to one device: a mix (mesh-replicated or committed
@@ -153,8 +156,11 @@ class Collector:
         state = jax.device_put(restore_tree(fresh, p.state) if start else fresh, device)
         t0 = last_snapshot = time.perf_counter()
         with tqdm(total=cfg.episodes, initial=min(len(p.finished), cfg.episodes), desc=desc, leave=False) as bar:
+            run = lambda t, s: tick(params, s, jax.random.fold_in(k_ticks, t))
+            ahead = None  # tick p.t's outputs, dispatched during tick p.t - 1's storing
             while p.t < cfg.max_ticks and len(p.finished) < cfg.episodes:
-                state, groups, ended, info = tick(params, state, jax.random.fold_in(k_ticks, p.t))
+                state, groups, ended, info = ahead if ahead is not None else run(p.t, state)
+                ahead = run(p.t + 1, state) if overlap and p.t + 1 < cfg.max_ticks else None
                 if p.t % cfg.store_every == 0:
                     groups = jax.device_get(groups)
                     if not np.isfinite(groups["rewards"]).all():

@@ -85,7 +85,8 @@ def test_a_collection_snapshot_round_trips_exactly(tmp_path):
 
 def test_a_stopped_collection_goes_on_exactly(tmp_path):
     """Stopped after 3 ticks, snapshotted to disk and continued with a reloaded buffer, a collection
-    gives the uninterrupted one's statistics and groups, on the same compiled tick."""
+    gives the uninterrupted one's statistics and groups, on the same compiled tick; the reference
+    waits for each tick's storing (``overlap=False``), the stopped one dispatches ahead."""
     import numpy as np
 
     cfg = train.tiny()
@@ -94,7 +95,7 @@ def test_a_stopped_collection_goes_on_exactly(tmp_path):
     scenes, key = cfg.scenes_for(0), jax.random.key(3)
     collector = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
     whole = GroupBuffer(tmp_path / "whole", cfg.grpo.capacity_episodes, shard_groups=4)
-    expected = collector.collect(params, scenes, whole, key)
+    expected = collector.collect(params, scenes, whole, key, overlap=False)
 
     part = GroupBuffer(tmp_path / "part", cfg.grpo.capacity_episodes, shard_groups=4)
     looks = iter(range(1, 100))

@@ -126,3 +126,15 @@ def test_a_collection_cut_short_by_max_ticks_says_so(tmp_path, capsys):
     stats = collector.collect(init_params(pcfg, jax.random.key(0)), scenes, GroupBuffer(tmp_path, 8), jax.random.key(1))
     assert stats["ticks"] == 2 and stats["episodes"] < collect_cfg.episodes
     assert f"max_ticks (2) reached with {stats['episodes']} of {collect_cfg.episodes} episodes" in capsys.readouterr().out
+
+
+def test_the_collection_benchmark_times_both_loops_on_the_same_ticks(capsys):
+    import re
+
+    from benchmarks import collection
+    collection.main(["--preset", "tiny", "--episodes", "1", "--repeats", "1"])
+    rows = re.findall(r"\| (waits for storing|dispatches ahead) \| (\d+) \| (\d+) \| [\d.]+ \| ([\d.]+) \|",
+                      capsys.readouterr().out)
+    assert [r[0] for r in rows] == list(collection.MODES)
+    assert rows[0][1:3] == rows[1][1:3] and int(rows[0][1]) > 0  # the same groups and ticks
+    assert all(float(r[3]) > 0 for r in rows)

@@ -394,7 +394,11 @@ def _base_policy(source: str) -> tuple[PolicyConfig, dict]:
 
 
 def load_run_policy(run_dir) -> tuple[PolicyConfig, dict]:
-    """The best parameters of a training run: its policy source merged with the best trainable state."""
+    """The best parameters of a training run: its policy source merged with the best trainable state.
+
+    Each iteration saves the params it ends on (its best) to ``checkpoints/`` and ``best/``
+    alike, so a run dir that kept only ``checkpoints/`` (a run state packed for another machine)
+    gives the same from its latest checkpoint."""
     run = json.loads((Path(run_dir) / "run.json").read_text())
     pcfg, params = _base_policy(run["policy_source"])
     if policy_digest(params) != run["policy_digest"]:
@@ -404,11 +408,12 @@ def load_run_policy(run_dir) -> tuple[PolicyConfig, dict]:
     state = create_train_state(params, grpo_cfg)
     ckpt = Checkpoints(run_dir)
     try:
-        best = ckpt.restore_best(_trainable_tree(state))
+        like = _trainable_tree(state)
+        best = ckpt.restore_best(like) if ckpt.best_step() is not None else ckpt.restore(like)
     finally:
         ckpt.close()
     if best is None:
-        raise FileNotFoundError(f"{run_dir} has no best checkpoint yet")
+        raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
     merged = jax.device_get(freeze.merge(best[1]["trainable"], state.frozen))
     return pcfg, jax.tree.map(jnp.asarray, merged)  # default placement, like every other policy source
 

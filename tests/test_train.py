@@ -106,6 +106,20 @@ def test_resume_after_interruption_reproduces_the_run(tiny_run, tmp_path, monkey
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
 
 
+def test_a_run_dir_without_best_gives_its_policy_from_the_latest_checkpoint(tiny_run, tmp_path):
+    """As a committed run state unpacked on another machine: checkpoints/ only."""
+    run_dir, _ = tiny_run
+    shutil.copytree(run_dir, tmp_path / "run", ignore=shutil.ignore_patterns("best", "buffer", "collect"))
+    assert not (tmp_path / "run" / "best").exists()
+    _, expected = train.load_run_policy(run_dir)
+    _, got = train.load_run_policy(tmp_path / "run")
+    for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(got)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    shutil.rmtree(tmp_path / "run" / "checkpoints")
+    with pytest.raises(FileNotFoundError, match="has no checkpoint yet"):
+        train.load_run_policy(tmp_path / "run")
+
+
 def test_a_run_killed_by_sigkill_mid_checkpoint_resumes_to_the_same_parameters(tiny_run, tmp_path):
     """A hard kill (no handler runs) as iteration 0's checkpoint starts to be written: --resume
     finishes the run with the uninterrupted run's parameters and metrics."""

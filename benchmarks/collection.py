@@ -6,8 +6,8 @@
 Builds the preset's collector (its envs, window of scenes and buffer), compiles with one
 collection, then times ``--repeats`` collections of ``--episodes`` episodes in each mode,
 alternating (same key, so both modes run the same ticks and store the same groups). Throughput
-is observation groups stored per second (B envs x ticks; each group G candidates sampled,
-scored and one executed), the median over the repeats.
+is observation groups stored per second (B envs x stored ticks; each group G candidates
+sampled, scored and one executed), the median over the repeats.
 """
 from __future__ import annotations
 

@@ -141,7 +141,7 @@ class Collector:
         ``snapshot_s`` seconds; when ``stop()`` turns true after a tick, a last snapshot is taken
         and `DeadlineReached` raised. With ``overlap`` each tick is dispatched before the host
         stores the previous one's groups (the device runs on meanwhile; the last dispatched tick
-        of a collection is discarded); the groups, statistics and snapshots are those of
+        of a collection is waited for and discarded); the groups, statistics and snapshots are those of
         ``overlap=False``, which waits for each tick's storing (the benchmark's baseline)."""
         cfg = self.cfg
         reset, tick, scene_batch, pools = self._env(tuple(scenes))
@@ -184,6 +184,7 @@ class Collector:
                     last_snapshot = now
                 if halt:
                     raise DeadlineReached(f"collection stopped after {p.t} ticks, {len(p.finished)} episodes")
+            jax.block_until_ready(ahead)  # the discarded tick: its time is this collection's
         if len(p.finished) >= cfg.episodes:
             buffer.discard_open()  # the episodes still running: the buffer keeps finished ones only
         else:

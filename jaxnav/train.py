@@ -157,7 +157,8 @@ class Trainer:
         self.log = MetricsLog(self.run_dir)
         self.best_tree = jax.device_get(_trainable_tree(self.state))
         self.start, self.pending, self.deadline = 0, None, None
-        self.updated_here = False  # an update ran in this process: its programs are compiled
+        # a collection / an update ran in this process: its programs are compiled
+        self.collected_here = self.updated_here = False
         atomic_write_json(self.run_dir / "run.json", {
             "train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
             "policy_source": policy_source, "policy_digest": policy_digest(params)})
@@ -221,6 +222,7 @@ class Trainer:
             except SnapshotMismatch as e:
                 tqdm.write(f"collection snapshot unusable ({e}): iteration {it} collects afresh")
                 stats = self._run_collection(it, keys, scenes, None)
+            self.collected_here = True
         except NonFiniteRewards as e:  # stopped at the first such tick, not after the whole collection
             raise TrainingDiverged(f"non-finite reward while collecting iteration {it}: {e}") from e
         if not math.isfinite(stats["mean_reward"]):
@@ -239,8 +241,10 @@ class Trainer:
 
     def _check_update_fits(self, it: int) -> None:
         """After collecting in this call: DeadlineReached if the update would not end in time
-        (`logged_seconds`; the next call, resuming at the collected stage, starts with it)."""
-        need = logged_seconds(self.log.read(), "update_time_s", self.updated_here)
+        (`logged_seconds` per minibatch times this buffer's; the next call, resuming at the
+        collected stage, starts with it)."""
+        per = logged_seconds(self.log.read(), "update_time_s", self.updated_here, per="minibatches")
+        need = per * self.buffer.num_minibatches(self.cfg.grpo.minibatch_groups) * self.cfg.grpo.epochs
         if self.deadline is not None and time.monotonic() + need > self.deadline:
             raise DeadlineReached(f"iteration {it} collected; its update (about {need:.0f} s) is left for the resume")
 
@@ -310,9 +314,11 @@ class Trainer:
 
     def _iteration_estimate(self) -> float:
         """Seconds the next iteration (or only its update, when it is collected) is expected to
-        take (`logged_seconds`)."""
-        key = "update_time_s" if self.pending is not None and self.pending["stats"] is not None else "iteration_s"
-        return logged_seconds(self.log.read(), key, self.updated_here)
+        take (`logged_seconds`); a whole iteration's programs count as compiled once both a
+        collection and an update ran in this process."""
+        if self.pending is not None and self.pending["stats"] is not None:
+            return logged_seconds(self.log.read(), "update_time_s", self.updated_here)
+        return logged_seconds(self.log.read(), "iteration_s", self.updated_here and self.collected_here)
 
     def run(self, deadline: float | None = None, whole_iterations: bool = False) -> list[dict]:
         """The remaining iterations. With ``deadline`` (``time.monotonic()`` seconds) an iteration
@@ -347,11 +353,12 @@ class Trainer:
         self.log.close()
 
 
-def logged_seconds(log: list[dict], key: str, compiled: bool) -> float:
-    """The seconds a logged stage (``key``) is expected to take again: the latest logged once its
+def logged_seconds(log: list[dict], key: str, compiled: bool, per: str | None = None) -> float:
+    """The seconds a logged stage (``key``) is expected to take again (with ``per``, a logged
+    count such as ``"minibatches"``: the seconds per unit of it): the latest logged once its
     programs are ``compiled`` in this process, else the longest logged (a first run compiles);
     0 with none logged."""
-    times = [r[key] for r in log if key in r]
+    times = [r[key] / r[per] if per else r[key] for r in log if key in r and (per is None or r.get(per))]
     return (times[-1] if compiled else max(times)) if times else 0.0
 
 

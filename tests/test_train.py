@@ -264,34 +264,38 @@ def test_cli_exit_status_says_whether_the_run_is_finished(tiny_run, tmp_path):
 
 
 def test_an_update_that_would_overrun_the_deadline_is_left_for_the_resume():
+    """Seconds per minibatch from the log times this buffer's minibatches (2 epochs of 10)."""
     from types import SimpleNamespace
 
     from jaxnav.runlog import DeadlineReached
-    log = [{"update_time_s": 250.0}, {}, {"update_time_s": 100.0}]
+    log = [{"update_time_s": 250.0, "minibatches": 20}, {}, {"update_time_s": 100.0, "minibatches": 40}]
     trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), updated_here=False,
+                              buffer=SimpleNamespace(num_minibatches=lambda groups: 10),
+                              cfg=SimpleNamespace(grpo=SimpleNamespace(minibatch_groups=64, epochs=2)),
                               deadline=time.monotonic() + 200)
-    with pytest.raises(DeadlineReached, match="about 250 s"):  # none ran here: the longest (it compiled)
+    with pytest.raises(DeadlineReached, match="about 250 s"):  # none ran here: the slowest (it compiled)
         train.Trainer._check_update_fits(trainer, 3)
-    trainer.updated_here = True  # one ran here: the latest, 100 s, fits
+    trainer.updated_here = True  # one ran here: the latest, 2.5 s a minibatch, 50 s, fits
     train.Trainer._check_update_fits(trainer, 3)
-    trainer.deadline = time.monotonic() + 50
-    with pytest.raises(DeadlineReached, match="about 100 s"):
+    trainer.deadline = time.monotonic() + 40
+    with pytest.raises(DeadlineReached, match="about 50 s"):
         train.Trainer._check_update_fits(trainer, 3)
     trainer.deadline = None
     train.Trainer._check_update_fits(trainer, 3)
 
 
-def test_the_iteration_estimate_is_the_longest_logged_until_an_update_ran_here():
+def test_the_iteration_estimate_is_the_longest_logged_until_its_programs_ran_here():
     from types import SimpleNamespace
     log = [{"iteration_s": 500.0, "update_time_s": 250.0}, {}, {"iteration_s": 300.0, "update_time_s": 150.0}]
-    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), pending=None, updated_here=False)
+    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), pending=None)
 
-    def estimate(updated_here):
-        trainer.updated_here = updated_here
+    def estimate(updated_here, collected_here=True):
+        trainer.updated_here, trainer.collected_here = updated_here, collected_here
         return train.Trainer._iteration_estimate(trainer)
     assert (estimate(False), estimate(True)) == (500.0, 300.0)  # a first iteration here compiles
+    assert estimate(True, collected_here=False) == 500.0  # only an update ran here: the collection compiles
     trainer.pending = {"stats": {"mean_reward": 1.0}}  # collected: only its update is left
-    assert (estimate(False), estimate(True)) == (250.0, 150.0)
+    assert (estimate(False), estimate(True, collected_here=False)) == (250.0, 150.0)
     trainer.pending = {"stats": None}  # a collection snapshot: the whole iteration, to be safe
     assert estimate(True) == 300.0
     trainer.log = SimpleNamespace(read=lambda: [])

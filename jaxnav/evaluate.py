@@ -316,7 +316,7 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
     """Runs every seed, writes ``episodes.json``, ``summary.json`` and ``summary.md`` to ``out_dir``.
 
     The summary also records what made it: the settings (`settings`), the policy's digest, the
-    device and the seconds its parts took. With ``cfg.chunk_envs`` each part is saved under
+    devices its parts ran on and the seconds they took. With ``cfg.chunk_envs`` each part is saved under
     ``out_dir/parts`` as it ends and a later call reuses the parts made with the same settings
     and policy; given ``deadline`` (``time.monotonic()``) no part starts that the latest one of
     this call says would overrun it (all parts share one program: only a call's first part can
@@ -328,13 +328,15 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
             raise ValueError(f"scene {spec!r} has {have} episodes, fewer than the {cfg.episodes_per_scene} asked for")
     out_dir.mkdir(parents=True, exist_ok=True)
     made_by = {**settings(specs, seeds, cfg), "policy_digest": policy_digest(params)}
-    records, seconds, latest = [], 0.0, 0.0
+    records, seconds, latest, devices = [], 0.0, 0.0, set()
+    device = jax.devices()[0].device_kind
     for seed in seeds:
         for envs in chunks(len(specs) * cfg.episodes_per_scene, cfg.chunk_envs):
             path = part_path(out_dir, seed, envs)
             saved = _saved_part(path, made_by) if cfg.chunk_envs else None
             if saved is not None:
                 records, seconds = records + saved["records"], seconds + saved["seconds"]
+                devices.add(saved.get("device", "device not recorded"))  # parts made before parts named theirs
                 continue
             if deadline is not None and time.monotonic() + 1.1 * latest > deadline:
                 return None
@@ -344,9 +346,10 @@ def evaluate(params, policy_cfg: PolicyConfig, specs, seeds, cfg: EvalConfig, ou
             took = round(time.monotonic() - t0, 1)
             if cfg.chunk_envs:
                 path.parent.mkdir(exist_ok=True)
-                atomic_write_json(path, {"made_by": made_by, "seconds": took, "records": part})
+                atomic_write_json(path, {"made_by": made_by, "device": device, "seconds": took, "records": part})
             records, seconds, latest = records + part, seconds + took, took
-    summary = {**aggregate(records), **made_by, "device": jax.devices()[0].device_kind, "seconds": round(seconds, 1)}
+            devices.add(device)
+    summary = {**aggregate(records), **made_by, "device": " + ".join(sorted(devices)), "seconds": round(seconds, 1)}
     atomic_write_json(out_dir / "episodes.json", records)
     atomic_write_text(out_dir / "summary.md", markdown(summary, f"{len(specs)} scenes x {cfg.episodes_per_scene} episodes"))
     atomic_write_json(out_dir / "summary.json", summary)  # last: its presence marks the evaluation done

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 from jaxnav import evaluate, train
 from jaxnav.collect import summarize
@@ -31,7 +32,10 @@ from jaxnav.runlog import Checkpoints, policy_digest
 SEEDS = (1234, 42, 10)
 FAMILIES = {"cluttered-hard": ("paper", ("seen", "unseen")), "home": ("paper-home", ("home-seen", "home-unseen"))}
 POLICIES = ("pretrained", "grpo-ft5")
-METRICS = ("success_rate", "spl", "collisions_per_episode")
+EPISODE_METRICS = {  # the table's metrics: each a mean over episodes of this per-episode value
+    "success_rate": lambda r: r["success"], "spl": lambda r: r["spl"], "collisions_per_episode": lambda r: r["collisions"],
+    "collision_episode_fraction": lambda r: float(r["collisions"] > 0)}
+METRICS = tuple(EPISODE_METRICS)
 TABLE_BEGIN, TABLE_END = "<!-- main-result table: begin -->", "<!-- main-result table: end -->"
 
 
@@ -251,8 +255,43 @@ def seed_means(p: Protocol, results, policy: str, family: str, split: str, seed:
         return None
     path = eval_dir(Path(results), job)
     summary = json.loads((path / "summary.json").read_text())
-    return {**summarize(json.loads((path / "episodes.json").read_text())),
-            "device": summary["device"], "seconds": summary["seconds"]}
+    records = json.loads((path / "episodes.json").read_text())
+    return {**summarize(records), "records": records, "device": summary["device"], "seconds": summary["seconds"]}
+
+
+def _episode_key(r: dict) -> tuple:
+    return r["scene"].partition("?")[0], r["episode"], r["seed"]  # the scene's name, not where its file lay
+
+
+def paired_difference(fine_tuned: list[dict], pretrained: list[dict]) -> dict:
+    """Fine-tuned minus pretrained over the same episodes (scene, episode index, seed: one start
+    and goal): per metric of `METRICS` the mean per-episode difference ``mean`` with its 95 %
+    t-interval ``low``, ``high``; and McNemar's exact two-sided p for success (``success_p``),
+    from the episodes only one policy succeeded in (``wins``: the fine-tuned one, ``losses``)."""
+    a, b = ({_episode_key(r): r for r in rs} for rs in (fine_tuned, pretrained))
+    if a.keys() != b.keys():
+        raise ValueError(f"the two evaluations ran other episodes: {len(a.keys() - b.keys())} only fine-tuned, "
+                         f"{len(b.keys() - a.keys())} only pretrained")
+    keys = sorted(a)
+    out = {}
+    for metric, value in EPISODE_METRICS.items():
+        d = np.array([value(a[k]) - value(b[k]) for k in keys], dtype=float)
+        half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else np.nan
+        out[metric] = {"mean": float(d.mean()), "low": float(d.mean() - half), "high": float(d.mean() + half)}
+    wins = sum(a[k]["success"] > b[k]["success"] for k in keys)
+    losses = sum(a[k]["success"] < b[k]["success"] for k in keys)
+    p = stats.binomtest(wins, wins + losses, 0.5).pvalue if wins + losses else 1.0
+    return {**out, "wins": int(wins), "losses": int(losses), "success_p": float(p), "episodes": len(keys)}
+
+
+def gain_line(label: str, seeds: int, d: dict) -> str:
+    """One line of the table's GRPO-FT5 minus pretrained list (`paired_difference` ``d``)."""
+    def ci(m, scale, fmt):
+        return f"{scale * d[m]['mean']:{fmt}} (95 % CI {scale * d[m]['low']:{fmt}} to {scale * d[m]['high']:{fmt}})"
+    return (f"- {label} ({seeds} paired seeds, {d['episodes']} paired episodes): SR {ci('success_rate', 100, '+.1f')} points, "
+            f"McNemar p = {d['success_p']:.3f} ({d['wins']} episodes only GRPO-FT5 succeeded in, {d['losses']} only "
+            f"pretrained); SPL {ci('spl', 100, '+.1f')} points; collisions / episode {ci('collisions_per_episode', 1, '+.2f')}; "
+            f"episodes with a collision {ci('collision_episode_fraction', 100, '+.1f')} points")
 
 
 def mean_std(values) -> str:
@@ -264,8 +303,8 @@ def mean_std(values) -> str:
 def table(p: Protocol, results) -> str:
     """Markdown: mean +- sample std over the seeds run, per family, split and policy; gains of GRPO-FT5;
     the GRPO runs that diverged."""
-    lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode | device, minutes / seed |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode | episodes with a collision | device, minutes / seed |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     gains = []
     for family, (_, splits) in p.families.items():
         for split in splits:
@@ -275,7 +314,7 @@ def table(p: Protocol, results) -> str:
                                    if (m := seed_means(p, results, policy, family, split, s)) is not None}
                 evals = list(by_seed[policy].values())
                 if not evals:
-                    lines.append(f"| {family} | {split} | {policy} | 0 | - | not run | | | |")
+                    lines.append(f"| {family} | {split} | {policy} | 0 | - | not run | | | | |")
                     continue
                 cells = [mean_std([r[m] for r in evals]) for m in METRICS]
                 cells.append(", ".join(sorted({r["device"] for r in evals})) + ", "
@@ -283,15 +322,15 @@ def table(p: Protocol, results) -> str:
                 lines.append(f"| {family} | {split} | {policy} | {len(evals)} | {evals[0]['episodes']} | " + " | ".join(cells) + " |")
             paired = [s for s in p.seeds if s in by_seed["pretrained"] and s in by_seed["grpo-ft5"]]
             if paired:
-                d = {m: np.mean([by_seed["grpo-ft5"][s][m] - by_seed["pretrained"][s][m] for s in paired])
-                     for m in METRICS}
-                gains.append(f"- {family} / {split} ({len(paired)} paired seeds): SR {100 * d['success_rate']:+.1f} points, SPL "
-                             f"{100 * d['spl']:+.1f} points, collisions / episode {d['collisions_per_episode']:+.2f}")
+                d = paired_difference(*([r for s in paired for r in by_seed[policy][s]["records"]]
+                                        for policy in ("grpo-ft5", "pretrained")))
+                gains.append(gain_line(f"{family} / {split}", len(paired), d))
     notes = [f"- {f} seed {s}: diverged after {d['iterations_done']} iterations "
              f"({'its best checkpoint' if d['has_best'] else 'no checkpoint: the pretrained policy'} evaluated as "
              f"grpo-ft5): {d['error']}" for f in p.families for s in p.seeds
              if (d := diverged(results, f, s)) is not None]
-    lines += [""] + ["GRPO-FT5 minus pretrained, mean over the seeds both were run with:"] + gains if gains else []
+    lines += [""] + ["GRPO-FT5 minus pretrained over the episodes both ran (the seeds both were run with; "
+                      "with one seed the intervals are over episodes only, not over training runs):"] + gains if gains else []
     lines += [""] + ["GRPO runs that diverged:"] + notes if notes else []
     return "\n".join(lines) + "\n"
 

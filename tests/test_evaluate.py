@@ -92,6 +92,12 @@ def test_an_evaluation_in_parts_resumes_after_the_saved_ones(tmp_path, monkeypat
     assert ran == [] and not (tmp_path / "summary.json").exists()  # past its deadline: no part starts
     evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path)
     assert ran == [range(1, 3)] and json.loads((tmp_path / "episodes.json").read_text()) == records
+    here = jax.devices()[0].device_kind
+    first = tmp_path / "parts" / "seed5-envs0-2.json"
+    assert json.loads(first.read_text())["device"] == here
+    first.write_text(json.dumps({**json.loads(first.read_text()), "device": "an earlier call's GPU"}))
+    (tmp_path / "summary.json").unlink()  # finished by a call on another device: both are named
+    assert evaluate.evaluate(params, tiny(), specs, [5], cfg, tmp_path)["device"] == " + ".join(sorted(["an earlier call's GPU", here]))
     other = init_params(tiny(), jax.random.key(1))  # another policy's parts are not reused
     assert evaluate.evaluate(other, tiny(), specs, [5], cfg, tmp_path)["policy_digest"] != summary["policy_digest"]
     assert ran == [range(1, 3), range(0, 2), range(1, 3)]

@@ -3,6 +3,7 @@ import json
 import shutil
 import time
 
+import numpy as np
 import pytest
 
 from jaxnav import main_result
@@ -52,7 +53,8 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     summary = json.loads((main_result.eval_dir(results, done[-1]) / "summary.json").read_text())
     assert summary["episodes_per_scene"] == 2 and summary["seeds"] == [7] and len(summary["policy_digest"]) == 64
     assert f"| {summary['device']}, {summary['seconds'] / 60:.1f} |" in text
-    assert "cluttered-easy / a (1 paired seeds): SR" in text and "cluttered-easy / b (1 paired seeds): SR" in text
+    assert "cluttered-easy / a (1 paired seeds, 2 paired episodes): SR" in text
+    assert "cluttered-easy / b (1 paired seeds, 2 paired episodes): SR" in text
     doc = tmp_path / "RESULTS.md"
     doc.write_text("# Results\n\nintro\n")
     main_result.write_table(doc, text)
@@ -63,6 +65,26 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
 def test_spread_over_seeds_is_the_sample_std():
     assert main_result.mean_std([0.5, 0.6, 0.7]) == "0.600 +- 0.100"  # sqrt(((-0.1)^2 + 0 + 0.1^2) / 2)
     assert main_result.mean_std([0.25]) == "0.250 +- -"
+
+
+def test_paired_difference_by_hand():
+    """Episodes pair by scene name, index and seed (not by where the scene's file lay)."""
+    def records(where, success, spl, collisions):
+        return [{"scene": f"s:{i % 2}?episodes={where}/s_{i % 2}.npy", "episode": i // 2, "seed": 3, "success": a,
+                 "spl": b, "collisions": c} for i, (a, b, c) in enumerate(zip(success, spl, collisions))]
+    ft = records("/gpu", [1, 1, 1, 1], [0.9, 0.8, 0.7, 0.5], [0, 2, 5, 1])
+    pre = records("/here", [0, 1, 1, 0], [0.0, 0.7, 0.6, 0.0], [3, 2, 1, 0])
+    d = main_result.paired_difference(ft[::-1], pre)
+    # success differences 1, 0, 0, 1: mean 0.5, sample std sqrt(1/3), t(0.975, 3) = 3.182446
+    half = 3.182446 * np.sqrt(1 / 3) / 2
+    assert d["success_rate"] == pytest.approx({"mean": 0.5, "low": 0.5 - half, "high": 0.5 + half}, rel=1e-6)
+    assert d["spl"]["mean"] == pytest.approx(0.4)  # 0.9, 0.1, 0.1, 0.5
+    assert d["collisions_per_episode"]["mean"] == pytest.approx(0.5)  # -3, 0, 4, 1
+    assert d["collision_episode_fraction"]["mean"] == pytest.approx(0.0)  # -1, 0, 0, 1
+    assert (d["wins"], d["losses"], d["episodes"]) == (2, 0, 4)
+    assert d["success_p"] == pytest.approx(0.5)  # two-sided exact: 2 * (1/2)^2
+    with pytest.raises(ValueError, match="ran other episodes: 0 only fine-tuned, 1 only pretrained"):
+        main_result.paired_difference(ft[:3], pre)
 
 
 def test_table_marks_what_has_not_run(tmp_path):
@@ -159,7 +181,8 @@ def test_a_diverged_run_is_recorded_and_the_protocol_goes_on(tmp_path, monkeypat
     text = main_result.table(TINY, results)
     assert "GRPO runs that diverged:" in text and "cluttered-easy seed 7: diverged after 0 iterations" in text
     # no checkpoint: the pretrained policy stands in, so the paired gain is exactly zero
-    assert "SR +0.0 points, SPL +0.0 points, collisions / episode +0.00" in text
+    assert ("SR +0.0 (95 % CI +0.0 to +0.0) points, McNemar p = 1.000 (0 episodes only GRPO-FT5 succeeded in, 0 only "
+            "pretrained); SPL +0.0 (95 % CI +0.0 to +0.0) points; collisions / episode +0.00 (95 % CI +0.00 to +0.00)") in text
 
 
 def test_an_evaluation_is_expected_to_last_as_its_split_did_last():

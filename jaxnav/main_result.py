@@ -158,7 +158,7 @@ def _train(p: Protocol, job: Job, rdir: Path, results: Path, deadline: float | N
                     whole_iterations=whole_iterations)
     except train.TrainingDiverged as e:
         iterations = [r["iteration"] for r in _json_lines(rdir / "metrics.jsonl") if "iteration" in r]
-        ckpt = Checkpoints(rdir)
+        ckpt = Checkpoints(rdir, create=False)
         try:
             has_best = ckpt.best_step() is not None
         finally:

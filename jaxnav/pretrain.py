@@ -614,7 +614,7 @@ def export_policy(run_dir, out_dir, overwrite: bool = False) -> dict:
     cfg, pcfg = policy_from_dict(run["policy_config"]), recorded_config(run["pretrain"])
     like = _tree(create_state(jax.eval_shape(lambda: init_params(cfg, jax.random.key(0))), pcfg))
     like = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), like)
-    ckpt = Checkpoints(run_dir)
+    ckpt = Checkpoints(run_dir, create=False)
     try:
         restored = ckpt.restore(like)
     finally:

@@ -162,13 +162,14 @@ class Checkpoints:
     writer never leaves a checkpoint that looks complete.
     """
 
-    def __init__(self, run_dir, max_to_keep: int = 2):
+    def __init__(self, run_dir, max_to_keep: int = 2, create: bool = True):
+        """``create=False`` for a reader: no empty ``checkpoints/`` or ``best/`` is left behind."""
         import orbax.checkpoint as ocp
         self._ocp = ocp
-        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+        opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create)
         self.latest = ocp.CheckpointManager(Path(run_dir).resolve() / "checkpoints", options=opts)
         self.best = ocp.CheckpointManager(Path(run_dir).resolve() / "best",
-                                          options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
+                                          options=ocp.CheckpointManagerOptions(max_to_keep=1, create=create))
 
     def _save(self, mgr, step: int, tree, meta: dict) -> None:
         args = self._ocp.args.Composite(tree=self._ocp.args.StandardSave(tree), meta=self._ocp.args.JsonSave(meta))

@@ -413,7 +413,7 @@ def load_run_policy(run_dir) -> tuple[PolicyConfig, dict]:
                          "the run started from, so its frozen layers cannot be rebuilt")
     grpo_cfg = GRPOConfig(**run["train"]["grpo"])
     state = create_train_state(params, grpo_cfg)
-    ckpt = Checkpoints(run_dir)
+    ckpt = Checkpoints(run_dir, create=False)
     try:
         like = _trainable_tree(state)
         best = ckpt.restore_best(like) if ckpt.best_step() is not None else ckpt.restore(like)

@@ -115,9 +115,11 @@ def test_a_run_dir_without_best_gives_its_policy_from_the_latest_checkpoint(tiny
     _, got = train.load_run_policy(tmp_path / "run")
     for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(got)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not (tmp_path / "run" / "best").exists()  # reading made no empty best/
     shutil.rmtree(tmp_path / "run" / "checkpoints")
     with pytest.raises(FileNotFoundError, match="has no checkpoint yet"):
         train.load_run_policy(tmp_path / "run")
+    assert not {"best", "checkpoints"} & {p.name for p in (tmp_path / "run").iterdir()}
 
 
 def test_a_run_killed_by_sigkill_mid_checkpoint_resumes_to_the_same_parameters(tiny_run, tmp_path):

@@ -39,14 +39,20 @@ def time_modes(collector: Collector, params, scenes, capacity: int, repeats: int
     return runs
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parser(doc: str) -> argparse.ArgumentParser:
+    """A collection benchmark's CLI: ``--preset``, ``--policy`` and ``--write``."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--preset", choices=sorted(train.TRAIN_PRESETS), default="tiny")
     ap.add_argument("--policy", help="policy source (checkpoint, run dir, random:PRESET:SEED, pretrained:NAME); "
                                      "default: the preset's policy with random weights")
+    ap.add_argument("--write", action="store_true", help="append the table to benchmarks/RESULTS.md")
+    return ap
+
+
+def main(argv=None):
+    ap = parser(__doc__)
     ap.add_argument("--episodes", type=int, help="episodes per collection (default: the preset's)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--write", action="store_true", help="append the table to benchmarks/RESULTS.md")
     args = ap.parse_args(argv)
     cfg = train.TRAIN_PRESETS[args.preset]()
     if args.episodes is not None:

@@ -31,7 +31,7 @@ from jaxnav.collect import policy_observation
 AHEAD = jnp.stack([jnp.linspace(0.2, 4.8, 24), jnp.zeros(24), jnp.zeros(24)], -1)
 
 
-def _seconds(fn, ticks: int) -> tuple[float, float]:
+def time_calls(fn, ticks: int) -> tuple[float, float]:
     """(first call incl. compilation, median of ``ticks`` later calls) in seconds."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
@@ -75,7 +75,7 @@ def bench(policy: str, scenes: str, episodes: int, precision: str, ticks: int, t
     every = jnp.arange(n)
     parts = {"tick": lambda: step(params, states, evaluate.draw_part_noise(key, pcfg, n, every)), "sampler": lambda: sample(params, states.obs, noise),
              "env step": lambda: env_step(states)}
-    out = {"envs": n, "device": device.device_kind, **{k: _seconds(fn, ticks) for k, fn in parts.items()}}
+    out = {"envs": n, "device": device.device_kind, **{k: time_calls(fn, ticks) for k, fn in parts.items()}}
     if trace:
         with jax.profiler.trace(trace, create_perfetto_trace=True):
             for _ in range(2):

@@ -71,6 +71,14 @@ def choose(samples: sampler.Samples, rewards, rule: str, key) -> jax.Array:
     raise ValueError(f"executed must be one of {EXECUTED}, got {rule!r}")
 
 
+def candidate_rewards(samples: sampler.Samples, obs, reward_cfg: reward.RewardConfig):
+    """(rewards [B, G], occupancy grids, inflated grids) of a tick's candidates, from its depth images."""
+    traj_xy = jnp.cumsum(samples.actions / 4.0, axis=-2)[..., :2]  # before the short-trajectory rule
+    occ, infl = jax.vmap(lambda d: reward.occupancy_grids(d, reward_cfg))(obs.depth)
+    terms = jax.vmap(lambda t, goal, o, i: reward.reward_terms(t, goal, o, i, reward_cfg))(traj_xy, obs.target, occ, infl)
+    return reward.total(terms), occ, infl
+
+
 def make_tick(policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.RewardConfig, grpo_cfg: GRPOConfig, env):
     """Jitted ``tick(params, env_state, key) -> (env_state, groups, ended, finished)``.
 
@@ -85,11 +93,7 @@ def make_tick(policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.R
         noise = sampler.draw_noise(k_noise, policy_cfg, obs.goal.shape[0], g)
         samples = sampler.sample(params, policy_cfg, pobs, noise, precision=cfg.precision,
                                  std_floor=grpo_cfg.std_floor)
-        traj_xy = jnp.cumsum(samples.actions / 4.0, axis=-2)[..., :2]  # before the short-trajectory rule
-        occ, infl = jax.vmap(lambda d: reward.occupancy_grids(d, reward_cfg))(obs.depth)
-        terms = jax.vmap(lambda t, goal, o, i: reward.reward_terms(t, goal, o, i, reward_cfg))(
-            traj_xy, obs.target, occ, infl)
-        rewards = reward.total(terms)
+        rewards, occ, infl = candidate_rewards(samples, obs, reward_cfg)
         pick = choose(samples, rewards, cfg.executed, k_pick)
         chosen = jnp.take_along_axis(samples.trajectories, pick[:, None, None, None], axis=1)[:, 0]
         groups = groups_from_samples(samples, rewards, grpo_cfg.k_prime) | {"occ": occ, "infl": infl, "target": obs.target}
@@ -99,7 +103,7 @@ def make_tick(policy_cfg: PolicyConfig, cfg: CollectConfig, reward_cfg: reward.R
     return tick
 
 
-# (configs, padded scene sizes) -> (jitted reset, jitted tick): collectors of one process (a
+# (configs, padded scene sizes) -> (env, jitted reset, jitted tick): collectors of one process (a
 # resumed run, another trainer) share them instead of tracing and compiling them again
 _PROGRAMS: dict = {}
 
@@ -122,13 +126,15 @@ class Collector:
         self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg = policy_cfg, cfg, reward_cfg, grpo_cfg
         self.sizes = None if pool is None else pool_sizes(tuple(pool), cfg.episodes_per_scene)
 
-    def _env(self, scenes: tuple[str, ...]):
+    def programs(self, scenes: tuple[str, ...]):
+        """``(env, reset, tick, scene_batch, pools)`` of a window: the batched env, its jitted reset
+        and tick (shared by the process's collectors), and the window's scenes and episode pools."""
         from jaxnav.envs import batched_env, env_scenes
         scene_batch, pools, template = env_scenes(scenes, self.cfg.num_envs, self.cfg.episodes_per_scene, self.sizes)
         key = (self.policy_cfg, program_fields(self.cfg), self.reward_cfg, self.grpo_cfg, template.sizes)
         if key not in _PROGRAMS:
             env = batched_env(template, self.cfg.max_episode_time)
-            _PROGRAMS[key] = (jax.jit(env.reset), make_tick(self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg, env))
+            _PROGRAMS[key] = (env, jax.jit(env.reset), make_tick(self.policy_cfg, self.cfg, self.reward_cfg, self.grpo_cfg, env))
         return (*_PROGRAMS[key], scene_batch, pools)
 
     def collect(self, params, scenes: tuple[str, ...], buffer, key, desc: str = "collect",
@@ -144,7 +150,7 @@ class Collector:
         of a collection is waited for and discarded); the groups, statistics and snapshots are those of
         ``overlap=False``, which waits for each tick's storing (the benchmark's baseline)."""
         cfg = self.cfg
-        reset, tick, scene_batch, pools = self._env(tuple(scenes))
+        _, reset, tick, scene_batch, pools = self.programs(tuple(scenes))
         # Params and env state committed to one device: a mix (mesh-replicated or committed
         # params, uncommitted state) makes the tick's outputs placed unlike its first inputs,
         # and its second call compile again.

@@ -263,35 +263,54 @@ def _episode_key(r: dict) -> tuple:
     return r["scene"].partition("?")[0], r["episode"], r["seed"]  # the scene's name, not where its file lay
 
 
+def t_interval(d) -> dict:
+    """``mean`` of the differences ``d`` with its 95 % t-interval ``low``, ``high`` (NaN for fewer than 2)."""
+    d = np.asarray(d, dtype=float)
+    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else np.nan
+    return {"mean": float(d.mean()), "low": float(d.mean() - half), "high": float(d.mean() + half)}
+
+
 def paired_difference(fine_tuned: list[dict], pretrained: list[dict]) -> dict:
     """Fine-tuned minus pretrained over the same episodes (scene, episode index, seed: one start
-    and goal): per metric of `METRICS` the mean per-episode difference ``mean`` with its 95 %
-    t-interval ``low``, ``high``; and McNemar's exact two-sided p for success (``success_p``),
-    from the episodes only one policy succeeded in (``wins``: the fine-tuned one, ``losses``)."""
+    and goal): per metric of `METRICS` the mean per-episode difference with its 95 % t-interval
+    (`t_interval`); and McNemar's exact two-sided p for success (``success_p``), from the episodes
+    only one policy succeeded in (``wins``: the fine-tuned one, ``losses``)."""
     a, b = ({_episode_key(r): r for r in rs} for rs in (fine_tuned, pretrained))
+    if not a or len(a) != len(fine_tuned) or len(b) != len(pretrained):
+        raise ValueError(f"no episodes, or one episode twice: {len(fine_tuned)} fine-tuned records of {len(a)} "
+                         f"episodes, {len(pretrained)} pretrained records of {len(b)}")
     if a.keys() != b.keys():
         raise ValueError(f"the two evaluations ran other episodes: {len(a.keys() - b.keys())} only fine-tuned, "
                          f"{len(b.keys() - a.keys())} only pretrained")
     keys = sorted(a)
-    out = {}
-    for metric, value in EPISODE_METRICS.items():
-        d = np.array([value(a[k]) - value(b[k]) for k in keys], dtype=float)
-        half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else np.nan
-        out[metric] = {"mean": float(d.mean()), "low": float(d.mean() - half), "high": float(d.mean() + half)}
+    out = {m: t_interval([value(a[k]) - value(b[k]) for k in keys]) for m, value in EPISODE_METRICS.items()}
     wins = sum(a[k]["success"] > b[k]["success"] for k in keys)
     losses = sum(a[k]["success"] < b[k]["success"] for k in keys)
     p = stats.binomtest(wins, wins + losses, 0.5).pvalue if wins + losses else 1.0
     return {**out, "wins": int(wins), "losses": int(losses), "success_p": float(p), "episodes": len(keys)}
 
 
-def gain_line(label: str, seeds: int, d: dict) -> str:
-    """One line of the table's GRPO-FT5 minus pretrained list (`paired_difference` ``d``)."""
-    def ci(m, scale, fmt):
-        return f"{scale * d[m]['mean']:{fmt}} (95 % CI {scale * d[m]['low']:{fmt}} to {scale * d[m]['high']:{fmt}})"
-    return (f"- {label} ({seeds} paired seeds, {d['episodes']} paired episodes): SR {ci('success_rate', 100, '+.1f')} points, "
-            f"McNemar p = {d['success_p']:.3f} ({d['wins']} episodes only GRPO-FT5 succeeded in, {d['losses']} only "
-            f"pretrained); SPL {ci('spl', 100, '+.1f')} points; collisions / episode {ci('collisions_per_episode', 1, '+.2f')}; "
-            f"episodes with a collision {ci('collision_episode_fraction', 100, '+.1f')} points")
+def _ci(d: dict, scale: float, fmt: str) -> str:
+    """``mean (95 % CI low to high)`` of a `t_interval`, scaled; ``n/a`` for the bounds of one value."""
+    bounds = ("n/a" if np.isnan(d["low"]) else f"{scale * d['low']:{fmt}} to {scale * d['high']:{fmt}}")
+    return f"{scale * d['mean']:{fmt}} (95 % CI {bounds})"
+
+
+def gain_line(label: str, d: dict, by_seed: dict) -> str:
+    """One line of the table's GRPO-FT5 minus pretrained list: `paired_difference` ``d`` over the
+    pooled episodes and, given two or more seeds, the interval over the seeds' SR and SPL
+    differences ``by_seed`` (metric -> one difference per seed), which includes the spread between
+    training runs that the episode interval leaves out."""
+    p = f"{d['success_p']:.3f}" if d["success_p"] >= 1e-3 else "< 0.001"
+    line = (f"- {label} ({len(by_seed['success_rate'])} paired seeds, {d['episodes']} paired episodes): "
+            f"SR {_ci(d['success_rate'], 100, '+.1f')} points, McNemar p = {p} ({d['wins']} episodes only GRPO-FT5 "
+            f"succeeded in, {d['losses']} only pretrained); SPL {_ci(d['spl'], 100, '+.1f')} points; collisions / "
+            f"episode {_ci(d['collisions_per_episode'], 1, '+.2f')}; episodes with a collision "
+            f"{_ci(d['collision_episode_fraction'], 100, '+.1f')} points")
+    if len(by_seed["success_rate"]) > 1:
+        line += (f"; over the seeds' differences: SR {_ci(t_interval(by_seed['success_rate']), 100, '+.1f')} points, "
+                 f"SPL {_ci(t_interval(by_seed['spl']), 100, '+.1f')} points")
+    return line
 
 
 def mean_std(values) -> str:
@@ -324,13 +343,16 @@ def table(p: Protocol, results) -> str:
             if paired:
                 d = paired_difference(*([r for s in paired for r in by_seed[policy][s]["records"]]
                                         for policy in ("grpo-ft5", "pretrained")))
-                gains.append(gain_line(f"{family} / {split}", len(paired), d))
+                per_seed = {m: [by_seed["grpo-ft5"][s][m] - by_seed["pretrained"][s][m] for s in paired] for m in METRICS}
+                gains.append(gain_line(f"{family} / {split}", d, per_seed))
     notes = [f"- {f} seed {s}: diverged after {d['iterations_done']} iterations "
              f"({'its best checkpoint' if d['has_best'] else 'no checkpoint: the pretrained policy'} evaluated as "
              f"grpo-ft5): {d['error']}" for f in p.families for s in p.seeds
              if (d := diverged(results, f, s)) is not None]
-    lines += [""] + ["GRPO-FT5 minus pretrained over the episodes both ran (the seeds both were run with; "
-                      "with one seed the intervals are over episodes only, not over training runs):"] + gains if gains else []
+    lines += [""] + ["GRPO-FT5 minus pretrained over the episodes both ran, pooled over the seeds both were run "
+                      "with (the episode intervals leave out the spread between training runs and treat a scene's "
+                      "episodes as independent; with two or more seeds the interval over the seeds' differences "
+                      "follows):"] + gains if gains else []
     lines += [""] + ["GRPO runs that diverged:"] + notes if notes else []
     return "\n".join(lines) + "\n"
 

@@ -109,3 +109,20 @@ def test_env_step_benchmark_reports_medians_over_windows():
     lo, hi = r["full_range"]
     assert 0 < lo <= r["full"] <= hi
     assert all(r[k] > 0 for k in ("physics+mpc", "camera", "mpc", "physics"))
+
+
+def test_collect_tick_benchmark_times_the_tick_and_its_parts(capsys):
+    from benchmarks import collect_tick
+    collect_tick.main(["--preset", "tiny", "--ticks", "1"])
+    out = capsys.readouterr().out
+    rows = {r.split(" | ")[0][2:]: r.split(" | ") for r in out.splitlines() if r.startswith("| ") and "---" not in r}
+    assert list(rows)[1:] == list(collect_tick.PARTS)  # after the header
+    assert all(float(rows[p][2]) > 0 for p in collect_tick.PARTS) and rows["tick"][3] == "1.00"
+    assert "The whole tick minus its three parts:" in out
+
+
+def test_collect_tick_benchmark_refuses_no_ticks(capsys):
+    from benchmarks import collect_tick
+    with pytest.raises(SystemExit):
+        collect_tick.main(["--ticks", "0"])
+    assert "--ticks must be at least 1, got 0" in capsys.readouterr().err

@@ -22,7 +22,7 @@ def test_windows_of_one_pool_share_one_compiled_tick(tmp_path):
     params = replicate(init_params(pcfg, jax.random.key(0)), data_mesh())  # as the trainer holds them
     collector = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=pool)
     buffer = GroupBuffer(tmp_path, cfg.grpo.capacity_episodes)
-    (reset, tick), second = (collector._env(w)[:2] for w in windows)  # the programs each window runs
+    (reset, tick), second = (collector.programs(w)[1:3] for w in windows)  # the programs each window runs
     assert second == (reset, tick)
     before = reset._cache_size(), tick._cache_size()  # another test of this process may have compiled them
     for i, window in enumerate(windows):
@@ -31,7 +31,7 @@ def test_windows_of_one_pool_share_one_compiled_tick(tmp_path):
     for program, n in zip((reset, tick), before):
         assert 1 <= program._cache_size() <= n + 1  # both windows: at most one compilation
     again = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=pool)  # e.g. a resumed run's
-    assert again._env(windows[0])[1] is tick  # traced and compiled once per process
+    assert again.programs(windows[0])[2] is tick  # traced and compiled once per process
 
 
 def test_stored_log_probs_use_the_update_std_floor(tmp_path):
@@ -112,7 +112,7 @@ def test_a_stopped_collection_goes_on_exactly(tmp_path):
     a, b = whole.get(np.arange(len(whole))), again.get(np.arange(len(again)))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
-    assert collector._env(scenes)[1]._cache_size() == 1  # a restored state compiles nothing new
+    assert collector.programs(scenes)[2]._cache_size() == 1  # a restored state compiles nothing new
 
 
 def test_a_collection_cut_short_by_max_ticks_says_so(tmp_path, capsys):
@@ -122,7 +122,7 @@ def test_a_collection_cut_short_by_max_ticks_says_so(tmp_path, capsys):
     collector = collect.Collector(pcfg, collect_cfg, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
     scenes = cfg.scenes_for(0)
     default = collect.Collector(pcfg, cfg.collect, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
-    assert collector._env(scenes)[:2] == default._env(scenes)[:2]  # the loop's bounds compile nothing new
+    assert collector.programs(scenes)[:3] == default.programs(scenes)[:3]  # the loop's bounds compile nothing new
     stats = collector.collect(init_params(pcfg, jax.random.key(0)), scenes, GroupBuffer(tmp_path, 8), jax.random.key(1))
     assert stats["ticks"] == 2 and stats["episodes"] < collect_cfg.episodes
     assert f"max_ticks (2) reached with {stats['episodes']} of {collect_cfg.episodes} episodes" in capsys.readouterr().out

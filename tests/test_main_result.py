@@ -85,6 +85,17 @@ def test_paired_difference_by_hand():
     assert d["success_p"] == pytest.approx(0.5)  # two-sided exact: 2 * (1/2)^2
     with pytest.raises(ValueError, match="ran other episodes: 0 only fine-tuned, 1 only pretrained"):
         main_result.paired_difference(ft[:3], pre)
+    with pytest.raises(ValueError, match="5 fine-tuned records of 4 episodes"):
+        main_result.paired_difference(ft + ft[:1], pre)  # a scene listed twice would pair nothing twice
+    with pytest.raises(ValueError, match="no episodes"):
+        main_result.paired_difference([], [])
+    # two seeds: the interval over their SR differences 0.1 and 0.3 (std sqrt(0.02), t(0.975, 1) = 12.7062)
+    line = main_result.gain_line("f / s", d, {"success_rate": [0.1, 0.3], "spl": [0.0, 0.2]})
+    assert "(2 paired seeds, 4 paired episodes): SR +50.0 (95 % CI" in line and "McNemar p = 0.500 (2 episodes" in line
+    assert line.endswith("over the seeds' differences: SR +20.0 (95 % CI -107.1 to +147.1) points, "
+                         "SPL +10.0 (95 % CI -117.1 to +137.1) points")
+    one = main_result.gain_line("f / s", main_result.paired_difference(ft[:1], pre[:1]), {"success_rate": [1.0]})
+    assert "SR +100.0 (95 % CI n/a) points" in one and "over the seeds" not in one
 
 
 def test_table_marks_what_has_not_run(tmp_path):

@@ -3,6 +3,7 @@
     python -m benchmarks.collect_tick --preset paper --policy pretrained:navdp_small   # the main result's tick (GPU)
     python -m benchmarks.collect_tick --preset tiny --ticks 1                          # CPU smoke
     python -m benchmarks.collect_tick --preset paper --trace $OUT/trace   # + a profiler trace of 2 whole ticks
+    python -m benchmarks.collect_tick --preset paper --num-envs 64        # how a tick scales with the batch
 
 Builds the preset's collector for its first window of scenes (the envs, programs and padding a
 training run uses) and times, each compiled alone and run ``--ticks`` times on the same state:
@@ -21,7 +22,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from benchmarks.collection import parser
+from benchmarks.collection import parser, preset
 from benchmarks.eval_tick import AHEAD, summarize_trace, time_calls
 from benchmarks.sampling import report
 from jaxnav import sampler, train
@@ -80,7 +81,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.ticks < 1:
         ap.error(f"--ticks must be at least 1, got {args.ticks}")
-    r = bench(train.TRAIN_PRESETS[args.preset](), args.policy, args.ticks, args.trace)
+    r = bench(preset(args), args.policy, args.ticks, args.trace)
     lines = table(r, args.preset, args.ticks)
     for path in sorted(Path(args.trace).rglob("perfetto_trace.json.gz")) if args.trace else []:
         lines += ["", f"Longest events of two whole ticks ({path.name}):", "", "| event | total ms | count |",

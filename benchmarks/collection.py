@@ -40,13 +40,24 @@ def time_modes(collector: Collector, params, scenes, capacity: int, repeats: int
 
 
 def parser(doc: str) -> argparse.ArgumentParser:
-    """A collection benchmark's CLI: ``--preset``, ``--policy`` and ``--write``."""
+    """A collection benchmark's CLI: ``--preset``, ``--policy``, ``--num-envs`` and ``--write``."""
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--preset", choices=sorted(train.TRAIN_PRESETS), default="tiny")
     ap.add_argument("--policy", help="policy source (checkpoint, run dir, random:PRESET:SEED, pretrained:NAME); "
                                      "default: the preset's policy with random weights")
+    ap.add_argument("--num-envs", type=int, help="envs collected in parallel (default: the preset's)")
     ap.add_argument("--write", action="store_true", help="append the table to benchmarks/RESULTS.md")
     return ap
+
+
+def preset(args) -> train.TrainConfig:
+    """The preset named by ``args``, with ``--num-envs`` if given."""
+    cfg = train.TRAIN_PRESETS[args.preset]()
+    if args.num_envs is not None:
+        if args.num_envs < 1:
+            raise SystemExit(f"--num-envs must be at least 1, got {args.num_envs}")
+        cfg = train.replace_nested(cfg, collect__num_envs=args.num_envs)
+    return cfg
 
 
 def main(argv=None):
@@ -54,7 +65,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, help="episodes per collection (default: the preset's)")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
-    cfg = train.TRAIN_PRESETS[args.preset]()
+    cfg = preset(args)
     if args.episodes is not None:
         cfg = train.replace_nested(cfg, collect__episodes=args.episodes)
     pcfg, params, source = train.initial_policy(cfg, args.policy)

@@ -8,14 +8,18 @@
 Builds the preset's collector for its first window of scenes (the envs, programs and padding a
 training run uses) and times, each compiled alone and run ``--ticks`` times on the same state:
 the whole tick (`jaxnav.collect.make_tick`: sampling with the chain's log-probs, the candidates'
-rewards from the depth images, the executed pick and the env step), the sampler alone, the
-reward alone (`jaxnav.collect.candidate_rewards`: occupancy grids and terms) on the sampler's
-candidates, and the env step alone with a fixed trajectory. The parts' sum against the whole
-says how much the tick loses outside them (dispatch, launch overhead, what fusion across the
-parts saves). Throughput is observation groups per second (B envs per tick).
+rewards from the depth images, the executed pick and the env step), the sampler alone (on the
+tick's own noise), the reward alone (`jaxnav.collect.candidate_rewards`: occupancy grids and
+terms) on the sampler's candidates, and the env step alone with a fixed trajectory, from the
+same state each call. The whole tick minus the three parts is what the tick does outside them
+(drawing the noise, the pick and gather, the stored groups' casts) less what one program
+saves against three (two dispatches, fusion across the parts, outputs such as the chain's
+noise the tick drops). Throughput is observation groups per second (B envs per tick).
 """
 from __future__ import annotations
 
+import functools
+import sys
 import time
 from pathlib import Path
 
@@ -31,31 +35,45 @@ from jaxnav.collect import Collector, candidate_rewards, policy_observation
 PARTS = ("tick", "sampler", "reward", "env step")
 
 
-def bench(cfg: train.TrainConfig, policy: str | None, ticks: int, trace: str | None = None) -> dict:
-    """{part: (first call s, median s)} of one window's tick and its parts, plus ``envs`` and ``device``."""
+def parts(cfg: train.TrainConfig, policy: str | None) -> tuple[dict, dict, dict]:
+    """({part: zero-argument call} of one window's tick and its parts, {part: a call to make
+    before timing it}, {envs, device, source}).
+
+    The sampler part draws the tick's own noise, so its candidates, and the reward part's
+    rewards made from them, are the tick's."""
     pcfg, params, source = train.initial_policy(cfg, policy)
     c = cfg.collect
-    collector = Collector(pcfg, c, cfg.reward, cfg.grpo, pool=cfg.scene_pool)
-    env, reset, tick, scene_batch, pools = collector.programs(cfg.scenes_for(0))
+    env, reset, tick, scene_batch, pools = Collector(pcfg, c, cfg.reward, cfg.grpo, pool=cfg.scene_pool).programs(
+        cfg.scenes_for(0))
     device = jax.devices()[0]
     params = jax.device_put(params, device)
     state = jax.device_put(reset(jax.random.split(jax.random.key(0), c.num_envs), scene_batch, pools), device)
     key = jax.random.key(1)
-    noise = sampler.draw_noise(key, pcfg, c.num_envs, pcfg.num_samples)
+    noise = sampler.draw_noise(jax.random.split(key)[0], pcfg, c.num_envs, pcfg.num_samples)  # the tick's k_noise
     sample = jax.jit(lambda p, o, z: sampler.sample(p, pcfg, policy_observation(o, pcfg), z, precision=c.precision,
                                                      std_floor=cfg.grpo.std_floor))
-    samples = sample(params, state.obs, noise)
     rewards = jax.jit(lambda s, o: candidate_rewards(s, o, cfg.reward))
     step = jax.jit(env.step)
     ahead = jnp.broadcast_to(AHEAD, (c.num_envs, *AHEAD.shape))
-    parts = {"tick": lambda: tick(params, state, key), "sampler": lambda: sample(params, state.obs, noise),
-             "reward": lambda: rewards(samples, state.obs), "env step": lambda: step(state, ahead)}
-    out = {"envs": c.num_envs, "device": device.device_kind, "source": source,
-           **{name: time_calls(fn, ticks) for name, fn in parts.items()}}
+    samples = functools.cache(lambda: sample(params, state.obs, noise))
+    calls = {"tick": lambda: tick(params, state, key), "sampler": lambda: sample(params, state.obs, noise),
+             "reward": lambda: rewards(samples(), state.obs), "env step": lambda: step(state, ahead)}
+    return calls, {"reward": samples}, {"envs": c.num_envs, "device": device.device_kind, "source": source}
+
+
+def bench(cfg: train.TrainConfig, policy: str | None, ticks: int, trace: str | None = None) -> dict:
+    """{part: (first call s incl. compiling, median s)} of `parts`, each printed as it is timed
+    (a call cut off by its time limit keeps those), plus ``envs``, ``device`` and ``source``."""
+    calls, before, out = parts(cfg, policy)
+    for name, fn in calls.items():
+        if name in before:  # e.g. the reward's candidates: its first call then compiles the reward alone
+            jax.block_until_ready(before[name]())
+        out[name] = time_calls(fn, ticks)
+        print(f"{name}: first call {out[name][0]:.1f} s, median {1e3 * out[name][1]:.2f} ms", file=sys.stderr, flush=True)
     if trace:
         with jax.profiler.trace(trace, create_perfetto_trace=True):
             for _ in range(2):
-                jax.block_until_ready(parts["tick"]())
+                jax.block_until_ready(calls["tick"]())
     return out
 
 
@@ -69,8 +87,8 @@ def table(r: dict, preset: str, ticks: int) -> list[str]:
         first, median = r[name]
         lines.append(f"| {name} | {first:.1f} | {1e3 * median:.2f} | {median / whole:.2f} | {r['envs'] / median:.0f} |")
     rest = whole - sum(r[name][1] for name in PARTS[1:])
-    lines += ["", f"The whole tick minus its three parts: {1e3 * rest:+.2f} ms ({rest / whole:+.2f} of the tick; "
-                  "negative when running the parts together saves time)."]
+    lines += ["", f"The whole tick minus its three parts: {1e3 * rest:+.2f} ms ({rest / whole:+.2f} of the tick): "
+                  "the noise draw, pick and casts outside the parts, less what one program saves against three."]
     return lines
 
 
@@ -81,7 +99,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.ticks < 1:
         ap.error(f"--ticks must be at least 1, got {args.ticks}")
-    r = bench(preset(args), args.policy, args.ticks, args.trace)
+    r = bench(preset(ap, args), args.policy, args.ticks, args.trace)
     lines = table(r, args.preset, args.ticks)
     for path in sorted(Path(args.trace).rglob("perfetto_trace.json.gz")) if args.trace else []:
         lines += ["", f"Longest events of two whole ticks ({path.name}):", "", "| event | total ms | count |",

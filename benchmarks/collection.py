@@ -50,12 +50,12 @@ def parser(doc: str) -> argparse.ArgumentParser:
     return ap
 
 
-def preset(args) -> train.TrainConfig:
+def preset(ap: argparse.ArgumentParser, args) -> train.TrainConfig:
     """The preset named by ``args``, with ``--num-envs`` if given."""
     cfg = train.TRAIN_PRESETS[args.preset]()
     if args.num_envs is not None:
         if args.num_envs < 1:
-            raise SystemExit(f"--num-envs must be at least 1, got {args.num_envs}")
+            ap.error(f"--num-envs must be at least 1, got {args.num_envs}")
         cfg = train.replace_nested(cfg, collect__num_envs=args.num_envs)
     return cfg
 
@@ -65,7 +65,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, help="episodes per collection (default: the preset's)")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
-    cfg = preset(args)
+    cfg = preset(ap, args)
     if args.episodes is not None:
         cfg = train.replace_nested(cfg, collect__episodes=args.episodes)
     pcfg, params, source = train.initial_policy(cfg, args.policy)

@@ -1,4 +1,5 @@
 """The sampling benchmark's CLI on a tiny preset (a smoke run of its code paths, not a timing)."""
+import numpy as np
 import pytest
 
 from benchmarks import sampling
@@ -127,5 +128,22 @@ def test_collect_tick_benchmark_refuses_no_ticks(capsys):
     with pytest.raises(SystemExit):
         collect_tick.main(["--ticks", "0"])
     assert "--ticks must be at least 1, got 0" in capsys.readouterr().err
-    with pytest.raises(SystemExit, match="--num-envs must be at least 1, got 0"):
+    with pytest.raises(SystemExit):
         collect_tick.main(["--num-envs", "0"])
+    assert "--num-envs must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_collect_tick_parts_compute_what_the_tick_computes():
+    """The sampler part runs on the tick's noise: its chain log-probs and the reward part's
+    rewards are the tick's stored ones (separate programs: float tolerance)."""
+    from benchmarks import collect_tick
+    from jaxnav import train
+    from jaxnav.update import groups_from_samples
+    cfg = train.tiny()
+    calls, before, _ = collect_tick.parts(cfg, None)
+    _, groups, _, _ = calls["tick"]()
+    rewards, occ, _ = calls["reward"]()
+    mine = groups_from_samples(before["reward"](), rewards, cfg.grpo.k_prime)
+    for k in ("rewards", "logp_old", "chain_x"):
+        np.testing.assert_allclose(np.asarray(mine[k]), np.asarray(groups[k]), rtol=1e-5, atol=1e-5, err_msg=k)
+    np.testing.assert_array_equal(np.asarray(occ), np.asarray(groups["occ"]))

@@ -3,17 +3,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import zipfile
 from collections import Counter
 
 import numpy as np
 
+from jaxnav.cli import input_errors
 from jaxnav.config import PolicyConfig, to_dict
 
 from .convert import convert, export, load_policy
 from .mapping import check_state_dict, infer_config
-from .torch_reader import CheckpointError, read_state_dict
+from .torch_reader import read_state_dict
 
 
 class _Parser(argparse.ArgumentParser):
@@ -151,10 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
-    try:
+    with input_errors():
         args.func(args)
-    except (CheckpointError, ValueError, OSError) as e:
-        sys.exit(f"error: {' '.join(str(e).split())}")
 
 
 if __name__ == "__main__":

@@ -9,8 +9,8 @@ import argparse
 import dataclasses
 import sys
 
-from checkpoints_port.torch_reader import CheckpointError
 from jaxnav import evaluate, sampler, train
+from jaxnav.cli import input_errors
 
 
 def parse(argv=None):
@@ -39,11 +39,10 @@ def main(argv=None) -> int:
                               stop_threshold=None if args.no_stop_rule else evaluate.EvalConfig.stop_threshold,
                               precision=args.precision, min_batch=args.min_batch)
     source = args.policy or f"random:{args.preset}:0"
-    try:
+    with input_errors(f"cannot load policy {source}"):
         pcfg, params = train._base_policy(source)
-    except (OSError, ValueError, CheckpointError) as e:
-        sys.exit(f"error: cannot load policy {source}: {e}")
-    summary = evaluate.evaluate(params, pcfg, specs, seeds, cfg, args.out)
+    with input_errors():
+        summary = evaluate.evaluate(params, pcfg, specs, seeds, cfg, args.out)
     print(evaluate.markdown(summary, f"{args.scenes}: {source}"))
     return 0
 

@@ -13,7 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from jaxnav import main_result
+from jaxnav import main_result, sampler
+from jaxnav.cli import input_errors
 
 ROOT = Path(__file__).resolve().parent
 
@@ -32,7 +33,7 @@ def parse(argv=None):
     ap.add_argument("--final-call", action="store_true", help="run: no later call on this machine resumes "
                     "what this one leaves: a GRPO iteration starts only if it would end in time, and the time left "
                     "after the run stops goes to the pretrained evaluations")
-    ap.add_argument("--eval-precision", help="the evaluations' sampler precision (default: the protocol's); parts "
+    ap.add_argument("--eval-precision", choices=sorted(sampler.PRECISIONS), help="the evaluations' sampler precision (default: the protocol's); parts "
                     "record it, so parts made with another are run again, never mixed")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
     return ap.parse_args(argv)
@@ -48,6 +49,12 @@ def protocol_of(args) -> main_result.Protocol:
 
 def main(argv=None) -> int:
     args = parse(argv)
+    with input_errors():
+        _command(args)
+    return 0
+
+
+def _command(args) -> None:
     protocol = protocol_of(args)
     if args.command == "run":
         deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
@@ -62,7 +69,6 @@ def main(argv=None) -> int:
         print(text)
         if args.write:
             main_result.write_table(ROOT / "RESULTS.md", text)
-    return 0
 
 
 if __name__ == "__main__":

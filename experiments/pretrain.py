@@ -12,6 +12,7 @@ import json
 import sys
 
 from jaxnav import critic_fit, pretrain
+from jaxnav.cli import input_errors
 from jaxnav.config import POLICY_PRESETS, policy_preset
 from jaxnav.critic_fit import RefitConfig
 
@@ -111,7 +112,8 @@ COMMANDS = {"collect": collect, "train": train, "refit-critic": refit_critic,
 
 def main(argv=None) -> int:
     args = parse(argv)
-    print(json.dumps(COMMANDS[args.command](args)))
+    with input_errors():
+        print(json.dumps(COMMANDS[args.command](args)))
     return 0
 
 

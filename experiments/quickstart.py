@@ -21,8 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-from checkpoints_port.torch_reader import CheckpointError
 from jaxnav import evaluate, pretrained, train
+from jaxnav.cli import input_errors
 from jaxnav.collect import CollectConfig
 from jaxnav.fileio import atomic_write_json, atomic_write_text
 from jaxnav.grpo import GRPOConfig
@@ -120,11 +120,9 @@ def main(argv=None) -> int:
     args = parse(argv)
     if args.tiny and args.policy is None:
         args.policy = "random:tiny:0"
-    try:
+    with input_errors(f"cannot load policy {args.policy or 'navdp_small (shipped)'}"):
         source = args.policy or str(pretrained.path())
         pcfg, params = train._base_policy(source)
-    except (OSError, ValueError, CheckpointError) as e:
-        sys.exit(f"error: cannot load policy {args.policy or 'navdp_small (shipped)'}: {e}")
     summary = run(args, source, pcfg, params)
     print(table(summary["before"], summary["after"], summary["episodes"]))
     print(f"wrote {Path(args.out) / 'summary.json'} ({summary['wall_time_s']:.0f} s)")

@@ -15,6 +15,7 @@ import sys
 import time
 
 from jaxnav import train
+from jaxnav.cli import input_errors
 from jaxnav.runlog import MetricsLog
 
 UNFINISHED = 3
@@ -57,7 +58,8 @@ def main(argv=None) -> int:
         return 0
     try:
         deadline = None if args.max_minutes is None else time.monotonic() + 60 * args.max_minutes
-        records = train.train(cfg, args.out, policy=args.policy, resume=args.resume, deadline=deadline)
+        with input_errors():
+            records = train.train(cfg, args.out, policy=args.policy, resume=args.resume, deadline=deadline)
     except train.TrainingDiverged as e:
         sys.exit(f"error: training stopped: {e} (best checkpoint kept in {args.out}/best)")
     for r in records:

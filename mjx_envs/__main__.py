@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 
 import jax
@@ -106,7 +107,12 @@ def main(argv=None) -> None:
     e.add_argument("--gif-every", type=int, default=2, help="keep every n-th camera frame")
     e.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    (render_cmd if args.cmd == "render" else episode_cmd)(args)
+    try:
+        (render_cmd if args.cmd == "render" else episode_cmd)(args)
+    except (OSError, ValueError) as e:  # an unreadable or bad scene, an unwritable --out: one line, status 1
+        if os.environ.get("JAXNAV_TRACEBACK", "") not in ("", "0"):
+            raise
+        raise SystemExit(f"error: {' '.join(str(e).split())}") from None
 
 
 if __name__ == "__main__":

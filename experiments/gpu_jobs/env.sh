@@ -10,6 +10,7 @@ echo /tmp/site_hf > "$(python -c 'import sysconfig; print(sysconfig.get_paths()[
 fi
 export PYTHONPATH=/tmp/site:$PWD$PYTHONPATH_TAIL PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache XLA_PYTHON_CLIENT_PREALLOCATE=false
+export JAXNAV_TRACEBACK=1  # a device log keeps the traceback of an input error (jaxnav.cli)
 # a compilation cache brought back by an earlier call (same card kind and jax version hit it)
 # (the pieces jaxcache.tgz.00, .01, ... that pack_cache returns; else an older single jaxcache.tgz)
 pieces=$(ls .whl/cache/jaxcache.tgz.[0-9][0-9] 2>/dev/null || ls .whl/cache/jaxcache.tgz 2>/dev/null)

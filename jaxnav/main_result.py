@@ -290,6 +290,20 @@ def paired_difference(fine_tuned: list[dict], pretrained: list[dict]) -> dict:
     return {**out, "wins": int(wins), "losses": int(losses), "success_p": float(p), "episodes": len(keys)}
 
 
+def scene_rows(label: str, fine_tuned: list[dict], pretrained: list[dict]) -> list[str]:
+    """Markdown rows of the per-scene table: per scene (by name) both policies' SR and the paired
+    differences (`paired_difference`) over that scene's episodes, pooled over the seeds given."""
+    scene = lambda r: _episode_key(r)[0]
+    rows = []
+    for name in sorted({scene(r) for r in pretrained}):
+        a, b = ([r for r in rs if scene(r) == name] for rs in (fine_tuned, pretrained))
+        d = paired_difference(a, b)
+        rows.append(f"| {label} | {name} | {d['episodes']} | {np.mean([r['success'] for r in b]):.3f} | "
+                    f"{np.mean([r['success'] for r in a]):.3f} | {_ci(d['success_rate'], 100, '+.1f')} | "
+                    f"{_ci(d['spl'], 100, '+.1f')} | {_ci(d['collisions_per_episode'], 1, '+.2f')} |")
+    return rows
+
+
 def _ci(d: dict, scale: float, fmt: str) -> str:
     """``mean (95 % CI low to high)`` of a `t_interval`, scaled; ``n/a`` for the bounds of one value."""
     bounds = ("n/a" if np.isnan(d["low"]) else f"{scale * d['low']:{fmt}} to {scale * d['high']:{fmt}}")
@@ -324,7 +338,7 @@ def table(p: Protocol, results) -> str:
     the GRPO runs that diverged."""
     lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode | episodes with a collision | device, minutes / seed |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    gains = []
+    gains, scenes = [], []
     for family, (_, splits) in p.families.items():
         for split in splits:
             by_seed = {}
@@ -341,10 +355,10 @@ def table(p: Protocol, results) -> str:
                 lines.append(f"| {family} | {split} | {policy} | {len(evals)} | {evals[0]['episodes']} | " + " | ".join(cells) + " |")
             paired = [s for s in p.seeds if s in by_seed["pretrained"] and s in by_seed["grpo-ft5"]]
             if paired:
-                d = paired_difference(*([r for s in paired for r in by_seed[policy][s]["records"]]
-                                        for policy in ("grpo-ft5", "pretrained")))
+                pooled = [[r for s in paired for r in by_seed[policy][s]["records"]] for policy in ("grpo-ft5", "pretrained")]
                 per_seed = {m: [by_seed["grpo-ft5"][s][m] - by_seed["pretrained"][s][m] for s in paired] for m in METRICS}
-                gains.append(gain_line(f"{family} / {split}", d, per_seed))
+                gains.append(gain_line(f"{family} / {split}", paired_difference(*pooled), per_seed))
+                scenes += scene_rows(f"{family} / {split}", *pooled)
     notes = [f"- {f} seed {s}: diverged after {d['iterations_done']} iterations "
              f"({'its best checkpoint' if d['has_best'] else 'no checkpoint: the pretrained policy'} evaluated as "
              f"grpo-ft5): {d['error']}" for f in p.families for s in p.seeds
@@ -353,6 +367,11 @@ def table(p: Protocol, results) -> str:
                       "with (the episode intervals leave out the spread between training runs and treat a scene's "
                       "episodes as independent; with two or more seeds the interval over the seeds' differences "
                       "follows):"] + gains if gains else []
+    lines += ["", "Per scene, the same pairing (a scene's episodes pooled over the paired seeds; differences "
+                  "GRPO-FT5 minus pretrained):", "",
+              "| family / split | scene | paired episodes | SR pretrained | SR GRPO-FT5 | SR difference, points | "
+              "SPL difference, points | collisions / episode difference |", "|---|---|---|---|---|---|---|---|"
+              ] + scenes if scenes else []
     lines += [""] + ["GRPO runs that diverged:"] + notes if notes else []
     return "\n".join(lines) + "\n"
 

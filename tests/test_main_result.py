@@ -55,6 +55,7 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     assert f"| {summary['device']}, {summary['seconds'] / 60:.1f} |" in text
     assert "cluttered-easy / a (1 paired seeds, 2 paired episodes): SR" in text
     assert "cluttered-easy / b (1 paired seeds, 2 paired episodes): SR" in text
+    assert "| cluttered-easy / a | cluttered-easy:0 | 2 |" in text and "| cluttered-easy / b | cluttered-easy:1 | 2 |" in text
     doc = tmp_path / "RESULTS.md"
     doc.write_text("# Results\n\nintro\n")
     main_result.write_table(doc, text)
@@ -96,6 +97,11 @@ def test_paired_difference_by_hand():
                          "SPL +10.0 (95 % CI -117.1 to +137.1) points")
     one = main_result.gain_line("f / s", main_result.paired_difference(ft[:1], pre[:1]), {"success_rate": [1.0]})
     assert "SR +100.0 (95 % CI n/a) points" in one and "over the seeds" not in one
+    # per scene: s:0 holds episodes 0, 2 (success 1, 1 vs 0, 1), s:1 episodes 1, 3 (1, 1 vs 1, 0)
+    rows = main_result.scene_rows("f / s", ft, pre[::-1])
+    assert [r.split(" | ")[1:5] for r in rows] == [["s:0", "2", "0.500", "1.000"], ["s:1", "2", "0.500", "1.000"]]
+    assert "| +50.0 (95 % CI -585.3 to +685.3) |" in rows[0]  # differences 1, 0: std sqrt(1/2), t(0.975, 1)
+    assert rows[0].endswith("| +0.50 (95 % CI -43.97 to +44.97) |")  # collisions 0 - 3, 5 - 1: std 4.95
 
 
 def test_table_marks_what_has_not_run(tmp_path):

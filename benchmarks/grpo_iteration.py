@@ -25,7 +25,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=sorted(train.TRAIN_PRESETS), default="tiny")
     ap.add_argument("--iterations", type=int, default=2)
-    ap.add_argument("--policy", help="policy source (checkpoint, run dir, random:PRESET:SEED); default: "
+    ap.add_argument("--policy", help="policy source (checkpoint, run dir, pretrained:NAME, random:PRESET:SEED); default: "
                                      "the preset's policy with random weights")
     ap.add_argument("--episodes", type=int)
     ap.add_argument("--num-envs", type=int)

@@ -28,6 +28,7 @@ import numpy as np
 from scipy import stats
 
 from jaxnav import pretrain, pretrained, sampler, train
+from jaxnav.cli import input_errors
 from jaxnav.fileio import atomic_write_json
 
 HITS = {"body": pretrain.BODY_HALF_WIDTH, "centre": 0.0}  # collision_radius of each kind of hit
@@ -141,8 +142,10 @@ def figures(p: dict) -> dict:
 def main(argv=None) -> int:
     args = parse(argv)
     source = pretrained.resolve(args.policy) if args.policy else str(pretrained.path())
-    cfg, params = train._base_policy(source)
-    data, grids = pretrain.load_dataset(args.data)
+    with input_errors(f"cannot load policy {source}"):
+        cfg, params = train._base_policy(source)
+    with input_errors(f"cannot read expert data {args.data}"):
+        data, grids = pretrain.load_dataset(args.data)
     label_cfg, label_from = training_label(source)
     result = {"policy": source, "data": args.data, "seed": args.seed, "label_from": label_from,
               **figures(pairs(params, cfg, data, grids, args.samples, args.batch, args.seed, label_cfg))}

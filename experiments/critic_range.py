@@ -16,6 +16,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxnav import evaluate, pretrained, train
+from jaxnav.cli import input_errors
 
 
 def parse(argv=None):
@@ -48,8 +49,10 @@ def critic_range(params, pcfg, scene: str, episodes: int, ticks: int, seed: int)
 def main(argv=None) -> int:
     args = parse(argv)
     source = args.policy or str(pretrained.path())
-    pcfg, params = train._base_policy(source)
-    r = critic_range(params, pcfg, args.scene, args.episodes, args.ticks, args.seed)
+    with input_errors(f"cannot load policy {source}"):
+        pcfg, params = train._base_policy(source)
+    with input_errors():
+        r = critic_range(params, pcfg, args.scene, args.episodes, args.ticks, args.seed)
     best, worst = r["best"], r["worst"]
     print(f"{source} on {args.scene}: {args.episodes} episodes x {args.ticks} ticks, seed {args.seed}")
     print(f"best candidate's critic: min {best.min():.3f}, median {np.median(best):.3f}, max {best.max():.3f}")

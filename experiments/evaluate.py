@@ -34,7 +34,8 @@ def parse(argv=None):
 def main(argv=None) -> int:
     args = parse(argv)
     specs = evaluate.SPLITS.get(args.scenes) or tuple(s for s in args.scenes.split(",") if s)
-    seeds = [int(s) for s in args.seeds.split(",")]
+    with input_errors("--seeds wants comma-separated integers"):
+        seeds = [int(s) for s in args.seeds.split(",")]
     cfg = dataclasses.replace(evaluate.EvalConfig(), episodes_per_scene=args.episodes, max_episode_time=args.max_time,
                               stop_threshold=None if args.no_stop_rule else evaluate.EvalConfig.stop_threshold,
                               precision=args.precision, min_batch=args.min_batch)

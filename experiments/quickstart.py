@@ -123,7 +123,8 @@ def main(argv=None) -> int:
     with input_errors(f"cannot load policy {args.policy or 'navdp_small (shipped)'}"):
         source = args.policy or str(pretrained.path())
         pcfg, params = train._base_policy(source)
-    summary = run(args, source, pcfg, params)
+    with input_errors():
+        summary = run(args, source, pcfg, params)
     print(table(summary["before"], summary["after"], summary["episodes"]))
     print(f"wrote {Path(args.out) / 'summary.json'} ({summary['wall_time_s']:.0f} s)")
     return 0

@@ -16,11 +16,11 @@ TRACEBACK_ENV = "JAXNAV_TRACEBACK"  # set to 1: input errors keep their tracebac
 
 @contextlib.contextmanager
 def input_errors(what: str = "") -> Iterator[None]:
-    """An input error raised inside ends the process: ``error: WHAT: reason`` on one line, status 1."""
+    """An input error raised inside ends the process: ``error: WHAT: reason (...)`` on one line, status 1."""
     try:
         yield
     except INPUT_ERRORS as e:
         if os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
             raise
         reason = " ".join(str(e).split()) or type(e).__name__
-        sys.exit(f"error: {what + ': ' if what else ''}{reason}")
+        sys.exit(f"error: {what + ': ' if what else ''}{reason} ({TRACEBACK_ENV}=1 shows where)")

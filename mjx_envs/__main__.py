@@ -35,7 +35,7 @@ def _pose(text: str, pool) -> np.ndarray:
         return np.asarray(pool.start[0], np.float64)
     pose = np.array([float(v) for v in text.split(",")])
     if pose.shape != (3,):
-        raise SystemExit(f"--pose wants X,Y,YAW or 'start', got {text!r}")
+        raise SystemExit(f"error: --pose wants X,Y,YAW or 'start', got {text!r}")
     return pose
 
 
@@ -112,7 +112,7 @@ def main(argv=None) -> None:
     except (OSError, ValueError) as e:  # an unreadable or bad scene, an unwritable --out: one line, status 1
         if os.environ.get("JAXNAV_TRACEBACK", "") not in ("", "0"):
             raise
-        raise SystemExit(f"error: {' '.join(str(e).split())}") from None
+        raise SystemExit(f"error: {' '.join(str(e).split()) or type(e).__name__} (JAXNAV_TRACEBACK=1 shows where)") from None
 
 
 if __name__ == "__main__":

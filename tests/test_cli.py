@@ -6,18 +6,22 @@ import pytest
 
 from checkpoints_port.torch_reader import CheckpointError
 from jaxnav.cli import TRACEBACK_ENV, input_errors
+from jaxnav.fileio import DirectoryBusy
+
+
+HINT = f" ({TRACEBACK_ENV}=1 shows where)"
 
 
 @pytest.mark.parametrize("error", [ValueError("bad\n  spec"), FileNotFoundError("no such file"),
-                                   CheckpointError("not a torch checkpoint")])
+                                   CheckpointError("not a torch checkpoint"), DirectoryBusy("run dir in use")])
 def test_an_input_error_becomes_one_line(error, monkeypatch):
-    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    monkeypatch.setenv(TRACEBACK_ENV, "0")  # 0 counts as unset
     with pytest.raises(SystemExit) as stop, input_errors("cannot load policy p"):
         raise error
-    assert stop.value.code == f"error: cannot load policy p: {' '.join(str(error).split())}"
+    assert stop.value.code == f"error: cannot load policy p: {' '.join(str(error).split())}{HINT}"
     with pytest.raises(SystemExit) as stop, input_errors():
         raise ValueError()
-    assert stop.value.code == "error: ValueError"  # an empty message still names something
+    assert stop.value.code == f"error: ValueError{HINT}"  # an empty message still names something
 
 
 def test_other_errors_and_the_traceback_switch_pass_through(monkeypatch):
@@ -66,3 +70,19 @@ def test_render_of_an_unreadable_mesh_exits_with_status_1_and_one_line(tmp_path)
     assert proc.returncode == 1
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("error: ")]
     assert len(lines) == 1 and str(bad) in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_evaluate_refuses_seeds_that_are_not_integers(tmp_path, monkeypatch):
+    from experiments.evaluate import main
+    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    with pytest.raises(SystemExit) as stop:
+        main(["--preset", "tiny", "--seeds", "1,x", "--out", str(tmp_path)])
+    assert stop.value.code.startswith("error: --seeds wants comma-separated integers: ")
+
+
+def test_quickstart_refuses_a_bad_scene_spec(tmp_path, monkeypatch):
+    from experiments.quickstart import main
+    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    with pytest.raises(SystemExit) as stop:
+        main(["--tiny", "--eval-scenes", "nosuch:1", "--out", str(tmp_path / "q")])
+    assert stop.value.code.startswith("error: ") and "nosuch" in stop.value.code

@@ -64,6 +64,9 @@ def _command(args) -> None:
     if args.command in ("run", "status"):
         for job in main_result.jobs(protocol):
             print(f"[{'x' if main_result.done(protocol, job, args.results, args.runs) else ' '}] {job}")
+        n, seconds, guessed = main_result.remaining_seconds(protocol, args.results, args.runs)
+        print(f"{n} jobs to run: about {seconds / 3600:.1f} device-hours of calls by the logged times of the "
+              f"finished ones ({guessed} estimated from another family; machine starts not counted)")
     if args.command == "table":
         text = main_result.table(protocol, args.results)
         print(text)

@@ -199,6 +199,26 @@ def eval_estimate(log: list[dict], job: Job) -> float:
     return 1.1 * latest[0].get("slowest_part", latest[0]["seconds"]) if latest else 0.0
 
 
+def remaining_seconds(p: Protocol, results, runs) -> tuple[int, float, int]:
+    """(jobs not done, the device-seconds they should take, how many of them have no finished job
+    of their kind, family and split to go by). A pending job should last as long as the finished
+    ones of its kind, family and split did on average (their logged calls summed), else those of
+    its kind in any family, less what it has logged already; a kind with none finished counts 0."""
+    spent = {}
+    for r in _json_lines(Path(results) / "jobs.jsonl"):
+        spent[r["job"]] = spent.get(r["job"], 0.0) + r["seconds"]
+    pending = [j for j in jobs(p) if not done(p, j, Path(results), Path(runs))]
+    finished = [j for j in jobs(p) if j not in pending and str(j) in spent]
+    total, guessed = 0.0, 0
+    for job in pending:
+        like = [spent[str(j)] for j in finished if (j.kind, j.family, j.split) == (job.kind, job.family, job.split)]
+        if not like:
+            guessed += 1
+            like = [spent[str(j)] for j in finished if j.kind == job.kind] or [0.0]
+        total += max(0.0, float(np.mean(like)) - spent.get(str(job), 0.0))
+    return len(pending), total, guessed
+
+
 def run_pending(p: Protocol, results, runs, deadline: float | None = None,
                 max_jobs: int | None = None, pretrained_only: bool = False, final_call: bool = False) -> list[Job]:
     """Runs the jobs not done yet, in order, until ``deadline`` (``time.monotonic()``) or

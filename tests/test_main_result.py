@@ -29,6 +29,10 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     results, runs = tmp_path / "results", tmp_path / "runs"
     assert main_result.run_pending(TINY, results, runs, deadline=time.monotonic() - 1) == []  # no time: nothing
     assert [j.kind for j in main_result.run_pending(TINY, results, runs, max_jobs=1)] == ["eval"]
+    first = json.loads((results / "jobs.jsonl").read_text())["seconds"]
+    # left: split b's two evaluations go by split a's (another split: guessed), the GRPO run by none
+    # (guessed, 0), the fine-tuned split a evaluation by the pretrained one (same kind, family, split)
+    assert main_result.remaining_seconds(TINY, results, runs) == (4, pytest.approx(3 * first), 3)
     only = main_result.run_pending(TINY, results, runs, pretrained_only=True)  # the GRPO run and its evaluations skipped
     assert [str(j) for j in only] == ["evaluate pretrained on cluttered-easy/b seed 7"]
     done = only + main_result.run_pending(TINY, results, runs)

@@ -214,6 +214,15 @@ class GroupBuffer:
         flat = {k: np.ascontiguousarray(out[k]) for k in self._dtype.names}
         return traverse_util.unflatten_dict(flat, sep=_SEP)
 
+    def layout(self, *lead: int) -> dict | None:
+        """What `get` returns, as `jax.ShapeDtypeStruct`s with the leading axes ``lead`` instead of
+        the groups'; None until the first group is added (its keys and shapes set the layout)."""
+        dtype = self._dtype
+        if dtype is None:
+            return None
+        flat = {k: jax.ShapeDtypeStruct((*lead, *dtype[k].shape), dtype[k].base) for k in dtype.names}
+        return traverse_util.unflatten_dict(flat, sep=_SEP)
+
     def num_minibatches(self, batch_groups: int) -> int:
         return -(-len(self) // batch_groups)
 

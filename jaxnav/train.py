@@ -14,7 +14,8 @@ source: the frozen parameters are rebuilt from it, never duplicated per checkpoi
 run keeps its policy and settings (`check_resumable`). While an iteration collects, ``collect/``
 holds a snapshot of it (env states, finished episodes, the buffer's index) every minute and
 at a deadline, so a run stopped mid-iteration goes on from its last snapshot if ``buffer/`` is
-still there (same machine), else collects that iteration afresh.
+still there (same machine), else collects that iteration afresh. A process's first collection
+compiles the update's programs meanwhile, in a background thread (`Trainer._compile_update_meanwhile`).
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ import functools
 import json
 import math
 import shutil
+import threading
 import time
 import zipfile
 from dataclasses import dataclass, field
@@ -159,6 +161,7 @@ class Trainer:
         self.start, self.pending, self.deadline = 0, None, None
         # a collection / an update ran in this process: its programs are compiled
         self.collected_here = self.updated_here = False
+        self.compiling: threading.Thread | None = None  # the update's programs, while collecting
         atomic_write_json(self.run_dir / "run.json", {
             "train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
             "policy_source": policy_source, "policy_digest": policy_digest(params)})
@@ -248,6 +251,35 @@ class Trainer:
         if self.deadline is not None and time.monotonic() + need > self.deadline:
             raise DeadlineReached(f"iteration {it} collected; its update (about {need:.0f} s) is left for the resume")
 
+    def _compile_update_meanwhile(self) -> None:
+        """Unless an update ran in this process already, or the deadline is nearer than the longest
+        logged update: compile the update's and the score's programs in a background thread while
+        this call collects, for the buffer's layout (known once it holds a group). They are the
+        process's (`make_update`, `make_scorer`), so the update then runs them without compiling:
+        a cold call no longer compiles them after its collection."""
+        need = logged_seconds(self.log.read(), "update_time_s", False) or 2 * SNAPSHOT_S
+        if self.updated_here or (self.deadline is not None and time.monotonic() + need > self.deadline):
+            return
+        self.compiling = threading.Thread(target=self._compile_update, name="compile-update", daemon=True)
+        self.compiling.start()
+
+    def _compile_update(self) -> None:
+        cfg = self.cfg
+        while (batches := self.buffer.layout(cfg.eval_every, cfg.grpo.minibatch_groups)) is None:
+            if self.compiling is None:  # the collection ended without a group (`_await_compiling`)
+                return
+            time.sleep(0.2)
+        try:
+            self.update.lower(self.state, batches, jax.random.key(0), cfg.eval_every).compile()
+            self.score.lower(self.state.params, self.buffer.layout(cfg.eval_groups), jax.random.key(0)).compile()
+        except Exception as e:  # costs nothing but the try: the update compiles when it runs, as before
+            tqdm.write(f"compiling the update while collecting failed ({type(e).__name__}: {e})")
+
+    def _await_compiling(self, timeout: float | None = None) -> None:
+        thread, self.compiling = self.compiling, None
+        if thread is not None:
+            thread.join(timeout)
+
     def _score(self, eval_groups, key) -> float:
         s = float(self.score(self.state.params, eval_groups, key))
         if not math.isfinite(s):
@@ -294,9 +326,12 @@ class Trainer:
     def iteration(self, it: int) -> dict:
         keys = _keys(self.cfg.seed, it)
         collected_earlier = self.pending is not None and self.pending["stats"] is not None
+        if not collected_earlier:
+            self._compile_update_meanwhile()
         record = {"iteration": it} | self._collect(it, keys)
         if not collected_earlier:
             self._check_update_fits(it)
+        self._await_compiling()
         t0 = time.perf_counter()
         record |= self._update(it, keys)
         self.updated_here = True
@@ -349,6 +384,8 @@ class Trainer:
         return out
 
     def close(self) -> None:
+        """Waits for a background compile, but not past the deadline."""
+        self._await_compiling(None if self.deadline is None else max(0.0, self.deadline - time.monotonic()))
         self.ckpt.close()
         self.log.close()
 

@@ -219,6 +219,24 @@ def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
         train.train(train.tiny(), tmp_path, resume=True)
 
 
+def test_the_update_compiles_while_the_first_collection_runs(tmp_path, caplog):
+    """A process that has not updated yet compiles the update's and the score's programs in a
+    background thread during its collection; the update itself then compiles neither. (A learning
+    rate of its own makes the update a program no other test compiled.)"""
+    cfg = train.tiny()
+    cfg = dataclasses.replace(cfg, iterations=1, grpo=dataclasses.replace(cfg.grpo, lr=1.234e-3))
+    jax.config.update("jax_log_compiles", True)  # global: config contexts are per thread
+    try:
+        with caplog.at_level("WARNING"):
+            train.train(cfg, tmp_path)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    compiled = [(r.threadName, r.getMessage().split(" with ")[0]) for r in caplog.records
+                if r.getMessage().startswith("Compiling jit(")]
+    assert ("compile-update", "Compiling jit(scan_update)") in compiled
+    assert not [c for c in compiled if c[0] != "compile-update" and c[1].endswith(("(scan_update)", "(score)"))]
+
+
 def test_non_finite_reward_stops_with_a_clear_error(tmp_path):
     cfg = train.tiny()
     cfg = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward, w_distance=float("nan")))

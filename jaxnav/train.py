@@ -162,6 +162,7 @@ class Trainer:
         # a collection / an update ran in this process: its programs are compiled
         self.collected_here = self.updated_here = False
         self.compiling: threading.Thread | None = None  # the update's programs, while collecting
+        self.compile_s: float | None = None  # how long that took, for the record
         atomic_write_json(self.run_dir / "run.json", {
             "train": to_dict(cfg), "policy_config": to_dict(policy_cfg),
             "policy_source": policy_source, "policy_digest": policy_digest(params)})
@@ -246,7 +247,8 @@ class Trainer:
         """After collecting in this call: DeadlineReached if the update would not end in time
         (`logged_seconds` per minibatch times this buffer's; the next call, resuming at the
         collected stage, starts with it)."""
-        per = logged_seconds(self.log.read(), "update_time_s", self.updated_here, per="minibatches")
+        per = logged_seconds(self.log.read(), "update_time_s", self.updated_here or self.compiling is not None,
+                             per="minibatches", compile_key="update_compile_s")
         need = per * self.buffer.num_minibatches(self.cfg.grpo.minibatch_groups) * self.cfg.grpo.epochs
         if self.deadline is not None and time.monotonic() + need > self.deadline:
             raise DeadlineReached(f"iteration {it} collected; its update (about {need:.0f} s) is left for the resume")
@@ -257,28 +259,34 @@ class Trainer:
         this call collects, for the buffer's layout (known once it holds a group). They are the
         process's (`make_update`, `make_scorer`), so the update then runs them without compiling:
         a cold call no longer compiles them after its collection."""
-        need = logged_seconds(self.log.read(), "update_time_s", False) or 2 * SNAPSHOT_S
-        if self.updated_here or (self.deadline is not None and time.monotonic() + need > self.deadline):
+        need = logged_seconds(self.log.read(), "update_time_s", False, compile_key="update_compile_s") or 2 * SNAPSHOT_S
+        if self.updated_here or self.compiling is not None or (
+                self.deadline is not None and time.monotonic() + need > self.deadline):
             return
+        self.compile_s = None
         self.compiling = threading.Thread(target=self._compile_update, name="compile-update", daemon=True)
         self.compiling.start()
 
     def _compile_update(self) -> None:
-        cfg = self.cfg
+        cfg, me = self.cfg, threading.current_thread()
         while (batches := self.buffer.layout(cfg.eval_every, cfg.grpo.minibatch_groups)) is None:
-            if self.compiling is None:  # the collection ended without a group (`_await_compiling`)
+            if self.compiling is not me:  # handed off (`_await_compiling`) before the buffer had a group
                 return
             time.sleep(0.2)
+        t0 = time.perf_counter()
         try:
             self.update.lower(self.state, batches, jax.random.key(0), cfg.eval_every).compile()
             self.score.lower(self.state.params, self.buffer.layout(cfg.eval_groups), jax.random.key(0)).compile()
+            self.compile_s = time.perf_counter() - t0
         except Exception as e:  # costs nothing but the try: the update compiles when it runs, as before
             tqdm.write(f"compiling the update while collecting failed ({type(e).__name__}: {e})")
 
-    def _await_compiling(self, timeout: float | None = None) -> None:
+    def _await_compiling(self, timeout: float | None = None) -> bool:
+        """Waits for the background compile (at most ``timeout`` s); whether it is over."""
         thread, self.compiling = self.compiling, None
         if thread is not None:
             thread.join(timeout)
+        return thread is None or not thread.is_alive()
 
     def _score(self, eval_groups, key) -> float:
         s = float(self.score(self.state.params, eval_groups, key))
@@ -331,9 +339,12 @@ class Trainer:
         record = {"iteration": it} | self._collect(it, keys)
         if not collected_earlier:
             self._check_update_fits(it)
-        self._await_compiling()
         t0 = time.perf_counter()
+        if not self._await_compiling(None if self.deadline is None else max(0.0, self.deadline - time.monotonic())):
+            raise DeadlineReached(f"iteration {it} collected; the update's compile did not end by the deadline")
         record |= self._update(it, keys)
+        if self.compile_s is not None:  # compiled while collecting: what an update compiling itself adds
+            record["update_compile_s"], self.compile_s = self.compile_s, None
         self.updated_here = True
         self._set_state(self.best_tree)  # the next iteration starts from the best
         record["iteration_s"] = record["collect_time_s"] + time.perf_counter() - t0  # earlier calls' collecting too
@@ -352,7 +363,7 @@ class Trainer:
         take (`logged_seconds`); a whole iteration's programs count as compiled once both a
         collection and an update ran in this process."""
         if self.pending is not None and self.pending["stats"] is not None:
-            return logged_seconds(self.log.read(), "update_time_s", self.updated_here)
+            return logged_seconds(self.log.read(), "update_time_s", self.updated_here, compile_key="update_compile_s")
         return logged_seconds(self.log.read(), "iteration_s", self.updated_here and self.collected_here)
 
     def run(self, deadline: float | None = None, whole_iterations: bool = False) -> list[dict]:
@@ -390,12 +401,15 @@ class Trainer:
         self.log.close()
 
 
-def logged_seconds(log: list[dict], key: str, compiled: bool, per: str | None = None) -> float:
+def logged_seconds(log: list[dict], key: str, compiled: bool, per: str | None = None,
+                   compile_key: str | None = None) -> float:
     """The seconds a logged stage (``key``) is expected to take again (with ``per``, a logged
     count such as ``"minibatches"``: the seconds per unit of it): the latest logged once its
-    programs are ``compiled`` in this process, else the longest logged (a first run compiles);
-    0 with none logged."""
-    times = [r[key] / r[per] if per else r[key] for r in log if key in r and (per is None or r.get(per))]
+    programs are ``compiled`` in this process, else the longest logged (a first run compiles),
+    each with its compile logged apart (``compile_key``, when the stage's own time left it out)
+    added; 0 with none logged."""
+    extra = (lambda r: 0.0) if compiled or compile_key is None else (lambda r: r.get(compile_key, 0.0))
+    times = [(r[key] + extra(r)) / (r[per] if per else 1) for r in log if key in r and (per is None or r.get(per))]
     return (times[-1] if compiled else max(times)) if times else 0.0
 
 

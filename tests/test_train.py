@@ -219,22 +219,27 @@ def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
         train.train(train.tiny(), tmp_path, resume=True)
 
 
-def test_the_update_compiles_while_the_first_collection_runs(tmp_path, caplog):
+def test_the_update_compiles_while_the_first_collection_runs(tmp_path, caplog, capsys):
     """A process that has not updated yet compiles the update's and the score's programs in a
-    background thread during its collection; the update itself then compiles neither. (A learning
-    rate of its own makes the update a program no other test compiled.)"""
+    background thread during its collection; the update itself then compiles neither, and the
+    record keeps the compile's time apart. (A learning rate and a reward weight of their own make
+    both programs new to this process; XLA logs a compilation once per program and process.)"""
     cfg = train.tiny()
-    cfg = dataclasses.replace(cfg, iterations=1, grpo=dataclasses.replace(cfg.grpo, lr=1.234e-3))
+    cfg = dataclasses.replace(cfg, iterations=1, grpo=dataclasses.replace(cfg.grpo, lr=1.234e-3),
+                              reward=dataclasses.replace(cfg.reward, w_zigzag=-0.0517))
     jax.config.update("jax_log_compiles", True)  # global: config contexts are per thread
     try:
         with caplog.at_level("WARNING"):
-            train.train(cfg, tmp_path)
+            (record,) = train.train(cfg, tmp_path)
     finally:
         jax.config.update("jax_log_compiles", False)
-    compiled = [(r.threadName, r.getMessage().split(" with ")[0]) for r in caplog.records
-                if r.getMessage().startswith("Compiling jit(")]
-    assert ("compile-update", "Compiling jit(scan_update)") in compiled
+    compiled = [(r.threadName, r.getMessage().split(" in ")[0]) for r in caplog.records
+                if r.getMessage().startswith("Finished XLA compilation of jit(")]
+    for program in ("scan_update", "score"):
+        assert ("compile-update", f"Finished XLA compilation of jit({program})") in compiled
     assert not [c for c in compiled if c[0] != "compile-update" and c[1].endswith(("(scan_update)", "(score)"))]
+    assert "compiling the update while collecting failed" not in capsys.readouterr().out
+    assert 0 < record["update_compile_s"] < record["iteration_s"]
 
 
 def test_non_finite_reward_stops_with_a_clear_error(tmp_path):
@@ -289,12 +294,15 @@ def test_an_update_that_would_overrun_the_deadline_is_left_for_the_resume():
 
     from jaxnav.runlog import DeadlineReached
     log = [{"update_time_s": 250.0, "minibatches": 20}, {}, {"update_time_s": 100.0, "minibatches": 40}]
-    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), updated_here=False,
+    trainer = SimpleNamespace(log=SimpleNamespace(read=lambda: log), updated_here=False, compiling=None,
                               buffer=SimpleNamespace(num_minibatches=lambda groups: 10),
                               cfg=SimpleNamespace(grpo=SimpleNamespace(minibatch_groups=64, epochs=2)),
                               deadline=time.monotonic() + 200)
     with pytest.raises(DeadlineReached, match="about 250 s"):  # none ran here: the slowest (it compiled)
         train.Trainer._check_update_fits(trainer, 3)
+    trainer.compiling = object()  # its programs compiled while collecting: the latest, as below
+    train.Trainer._check_update_fits(trainer, 3)
+    trainer.compiling = None
     trainer.updated_here = True  # one ran here: the latest, 2.5 s a minibatch, 50 s, fits
     train.Trainer._check_update_fits(trainer, 3)
     trainer.deadline = time.monotonic() + 40
@@ -316,6 +324,9 @@ def test_the_iteration_estimate_is_the_longest_logged_until_its_programs_ran_her
     assert estimate(True, collected_here=False) == 500.0  # only an update ran here: the collection compiles
     trainer.pending = {"stats": {"mean_reward": 1.0}}  # collected: only its update is left
     assert (estimate(False), estimate(True, collected_here=False)) == (250.0, 150.0)
+    log[2]["update_compile_s"] = 120.0  # compiled while collecting: a cold update adds that compile
+    assert (estimate(False), estimate(True)) == (270.0, 150.0)
+    del log[2]["update_compile_s"]
     trainer.pending = {"stats": None}  # a collection snapshot: the whole iteration, to be safe
     assert estimate(True) == 300.0
     trainer.log = SimpleNamespace(read=lambda: [])

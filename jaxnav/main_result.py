@@ -324,6 +324,19 @@ def scene_rows(label: str, fine_tuned: list[dict], pretrained: list[dict]) -> li
     return rows
 
 
+def outcome_row(label: str, policy: str, seeds: list[int], records: list[dict], max_time: float) -> str:
+    """A Markdown row of how episodes ended: of the failures, the fraction that ended before the
+    ``max_time`` timeout (stuck, in practice), the fraction with a contact and their median count of
+    collisions; of the successes, the fraction with a contact and its median among them."""
+    fail, succ = ([r for r in records if bool(r["success"]) is ok] for ok in (False, True))
+    frac = lambda rs, f: f"{np.mean([f(r) for r in rs]):.3f}" if rs else "-"
+    median = lambda rs: f"{np.median([r['collisions'] for r in rs]):.1f}" if rs else "-"
+    hit = lambda r: r["collisions"] > 0
+    return (f"| {label} | {policy} | {', '.join(map(str, seeds))} | {len(fail)} | {frac(fail, lambda r: r['time'] < max_time - 1e-6)} | "
+            f"{frac(fail, hit)} | {median(fail)} | {len(succ)} | {frac(succ, hit)} | "
+            f"{median([r for r in succ if hit(r)])} |")
+
+
 def _ci(d: dict, scale: float, fmt: str) -> str:
     """``mean (95 % CI low to high)`` of a `t_interval`, scaled; ``n/a`` for the bounds of one value."""
     bounds = ("n/a" if np.isnan(d["low"]) else f"{scale * d['low']:{fmt}} to {scale * d['high']:{fmt}}")
@@ -358,7 +371,7 @@ def table(p: Protocol, results) -> str:
     the GRPO runs that diverged."""
     lines = ["| family | split | policy | seeds | episodes / seed | SR | SPL | collisions / episode | episodes with a collision | device, minutes / seed |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    gains, scenes = [], []
+    gains, scenes, outcomes = [], [], []
     for family, (_, splits) in p.families.items():
         for split in splits:
             by_seed = {}
@@ -374,6 +387,12 @@ def table(p: Protocol, results) -> str:
                              + " / ".join(f"{r['seconds'] / 60:.1f}" for r in evals))
                 lines.append(f"| {family} | {split} | {policy} | {len(evals)} | {evals[0]['episodes']} | " + " | ".join(cells) + " |")
             paired = [s for s in p.seeds if s in by_seed["pretrained"] and s in by_seed["grpo-ft5"]]
+            for policy in POLICIES:  # over the paired seeds if any, so that the two rows compare
+                seeds = paired or sorted(by_seed[policy])
+                if seeds:
+                    outcomes.append(outcome_row(f"{family} / {split}", policy, seeds,
+                                                [r for s in seeds for r in by_seed[policy][s]["records"]],
+                                                p.max_episode_time))
             if paired:
                 pooled = [[r for s in paired for r in by_seed[policy][s]["records"]] for policy in ("grpo-ft5", "pretrained")]
                 per_seed = {m: [by_seed["grpo-ft5"][s][m] - by_seed["pretrained"][s][m] for s in paired] for m in METRICS}
@@ -392,6 +411,11 @@ def table(p: Protocol, results) -> str:
               "| family / split | scene | paired episodes | SR pretrained | SR GRPO-FT5 | SR difference, points | "
               "SPL difference, points | collisions / episode difference |", "|---|---|---|---|---|---|---|---|"
               ] + scenes if scenes else []
+    lines += ["", "How episodes ended, over the paired seeds (else every seed run). A failure that ended before "
+                  "the timeout was stuck (moved under 0.3 m in 15 s) or, rarely, invalid (`mjx_envs.task`):", "",
+              "| family / split | policy | seeds | failures | of them ended before the timeout | of them with a collision | "
+              "median collisions of a failure | successes | of them with a collision | median collisions of a "
+              "success with any |", "|---|---|---|---|---|---|---|---|---|---|"] + outcomes if outcomes else []
     lines += [""] + ["GRPO runs that diverged:"] + notes if notes else []
     return "\n".join(lines) + "\n"
 

@@ -60,6 +60,7 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     assert "cluttered-easy / a (1 paired seeds, 2 paired episodes): SR" in text
     assert "cluttered-easy / b (1 paired seeds, 2 paired episodes): SR" in text
     assert "| cluttered-easy / a | cluttered-easy:0 | 2 |" in text and "| cluttered-easy / b | cluttered-easy:1 | 2 |" in text
+    assert "| cluttered-easy / a | pretrained | 7 |" in text and "| cluttered-easy / b | grpo-ft5 | 7 |" in text
     doc = tmp_path / "RESULTS.md"
     doc.write_text("# Results\n\nintro\n")
     main_result.write_table(doc, text)
@@ -106,6 +107,15 @@ def test_paired_difference_by_hand():
     assert [r.split(" | ")[1:5] for r in rows] == [["s:0", "2", "0.500", "1.000"], ["s:1", "2", "0.500", "1.000"]]
     assert "| +50.0 (95 % CI -585.3 to +685.3) |" in rows[0]  # differences 1, 0: std sqrt(1/2), t(0.975, 1)
     assert rows[0].endswith("| +0.50 (95 % CI -43.97 to +44.97) |")  # collisions 0 - 3, 5 - 1: std 4.95
+
+
+def test_outcome_row_by_hand():
+    rows = [(False, 45.0, 3), (False, 120.0, 0), (False, 30.0, 1), (True, 50.0, 0), (True, 60.0, 4)]
+    records = [{"success": float(s), "time": t, "collisions": float(c)} for s, t, c in rows]
+    # failures: 2 of 3 ended early, 2 of 3 collided, median of 3, 0, 1; successes: 1 of 2 collided, with 4
+    assert main_result.outcome_row("f / s", "pretrained", [7], records, 120.0) == \
+        "| f / s | pretrained | 7 | 3 | 0.667 | 0.667 | 1.0 | 2 | 0.500 | 4.0 |"
+    assert main_result.outcome_row("f / s", "p", [7], records[:3], 120.0).endswith("| 0 | - | - |")  # no success
 
 
 def test_table_marks_what_has_not_run(tmp_path):

@@ -146,8 +146,9 @@ def _trainable_tree(state) -> dict:
 class Trainer:
     """Holds what persists across iterations; `run` executes the remaining iterations."""
 
-    def __init__(self, cfg: TrainConfig, run_dir, params, policy_cfg: PolicyConfig, policy_source: str | None):
-        self.cfg, self.policy_cfg = cfg, policy_cfg
+    def __init__(self, cfg: TrainConfig, run_dir, params, policy_cfg: PolicyConfig, policy_source: str | None,
+                 compile_ahead: bool = True):
+        self.cfg, self.policy_cfg, self.compile_ahead = cfg, policy_cfg, compile_ahead
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.state = create_train_state(params, cfg.grpo)
@@ -254,13 +255,13 @@ class Trainer:
             raise DeadlineReached(f"iteration {it} collected; its update (about {need:.0f} s) is left for the resume")
 
     def _compile_update_meanwhile(self) -> None:
-        """Unless an update ran in this process already, or the deadline is nearer than the longest
+        """Unless switched off (``compile_ahead``), an update ran in this process already, or the deadline is nearer than the longest
         logged update: compile the update's and the score's programs in a background thread while
         this call collects, for the buffer's layout (known once it holds a group). They are the
         process's (`make_update`, `make_scorer`), so the update then runs them without compiling:
         a cold call no longer compiles them after its collection."""
         need = logged_seconds(self.log.read(), "update_time_s", False, compile_key="update_compile_s") or 2 * SNAPSHOT_S
-        if self.updated_here or self.compiling is not None or (
+        if not self.compile_ahead or self.updated_here or self.compiling is not None or (
                 self.deadline is not None and time.monotonic() + need > self.deadline):
             return
         self.compile_s = None
@@ -493,13 +494,14 @@ def trainable_count(cfg: TrainConfig) -> int:
 
 
 def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = False,
-          deadline: float | None = None, whole_iterations: bool = False) -> list[dict]:
+          deadline: float | None = None, whole_iterations: bool = False, compile_ahead: bool = True) -> list[dict]:
     """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run
-    (with ``deadline`` and ``whole_iterations``, see `Trainer.run`). A resumed run starts from its own policy unless
+    (with ``deadline`` and ``whole_iterations``, see `Trainer.run`; ``compile_ahead=False``: the
+    update compiles when it first runs, not during the first collection). A resumed run starts from its own policy unless
     ``policy`` is given, which must hold the same parameters (`check_resumable`). The run
     directory is locked meanwhile: a second trainer there is refused (`DirectoryBusy`)."""
     with directory_lock(run_dir, "training run"):
-        trainer = _trainer(cfg, run_dir, policy, resume)
+        trainer = _trainer(cfg, run_dir, policy, resume, compile_ahead)
         try:
             if resume and not trainer.resume():
                 tqdm.write(f"nothing to resume in {run_dir}: starting fresh")
@@ -508,7 +510,7 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
             trainer.close()
 
 
-def _trainer(cfg: TrainConfig, run_dir, policy: str | None, resume: bool) -> Trainer:
+def _trainer(cfg: TrainConfig, run_dir, policy: str | None, resume: bool, compile_ahead: bool = True) -> Trainer:
     run = _resumable_run(run_dir) if resume else None
     if not resume and _holds_a_run(run_dir):
         raise FileExistsError(f"{run_dir} already holds a run (checkpoints, a collection snapshot or metrics): "
@@ -518,7 +520,7 @@ def _trainer(cfg: TrainConfig, run_dir, policy: str | None, resume: bool) -> Tra
     pcfg, params, source = initial_policy(cfg, policy)
     if run is not None:
         check_resumable(run, cfg, source, params, run_dir)
-    return Trainer(cfg, run_dir, params, pcfg, source)
+    return Trainer(cfg, run_dir, params, pcfg, source, compile_ahead)
 
 
 def _holds_a_run(run_dir) -> bool:

@@ -147,3 +147,18 @@ def test_collect_tick_parts_compute_what_the_tick_computes():
     for k in ("rewards", "logp_old", "chain_x"):
         np.testing.assert_allclose(np.asarray(mine[k]), np.asarray(groups[k]), rtol=1e-5, atol=1e-5, err_msg=k)
     np.testing.assert_array_equal(np.asarray(occ), np.asarray(groups["occ"]))
+
+
+def test_compile_ahead_table_by_hand():
+    from types import SimpleNamespace
+
+    from benchmarks import compile_ahead
+    run = lambda it, compile_s: {"iteration_s": it, "collect_time_s": 80.0, "update_time_s": 20.0,
+                                 "update_compile_s": compile_s, "device": "cpu"}
+    runs = {"after": [run(140.0, 0.0), run(130.0, 0.0)], "during": [run(100.0, 30.0), run(110.0, 20.0)]}
+    lines = compile_ahead.table(SimpleNamespace(preset="tiny", policy=None, repeats=2), runs)
+    assert "| after the collection | 135.0 | 80.0 | 20.0 | 0.0 |" in lines
+    assert "| during the collection | 105.0 | 80.0 | 20.0 | 25.0 |" in lines
+    assert lines[-1] == "Iteration time, after / during: **1.29x**."  # 135 / 105
+    with pytest.raises(SystemExit, match="--repeats must be at least 1"):
+        compile_ahead.main(["--repeats", "0"])

@@ -162,3 +162,39 @@ def test_compile_ahead_table_by_hand():
     assert lines[-1] == "Iteration time, after / during: **1.29x**."  # 135 / 105
     with pytest.raises(SystemExit, match="--repeats must be at least 1"):
         compile_ahead.main(["--repeats", "0"])
+
+
+def test_collection_env_count_table_by_hand():
+    from benchmarks import collection
+    run = lambda groups, ticks, s: {"groups_collected": groups, "ticks": ticks, "collect_time_s": s}
+    runs = {16: [run(1600, 100, 4.0), run(1600, 100, 2.0)], 64: [run(6400, 100, 5.0), run(6400, 100, 3.0)]}
+    lines = collection.env_count_table(runs)
+    assert lines[0] == ("| envs | groups (first repeat) | ticks (first repeat) | collect s (median) | "
+                        "groups/s (median) | vs 16 envs |")
+    assert collection.env_count_table({1: runs[16], 2: runs[64]})[0].endswith("| vs 1 env |")
+    assert lines[2] == "| 16 | 1600 | 100 | 3.00 | 600.0 | 1.00x |"  # median of 400 and 800 groups/s
+    assert lines[3] == "| 64 | 6400 | 100 | 4.00 | 1706.7 | 2.84x |"  # median of 1280 and 2133.3
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--compare-envs", "16"], "at least two distinct env counts"),
+    (["--compare-envs", "16,16"], "at least two distinct env counts"),
+    (["--compare-envs", "0,4"], "each at least 1"),
+    (["--compare-envs", "16,sixty"], "comma-separated env counts"),
+    (["--compare-envs", "1,2", "--num-envs", "4"], "exclude each other"),
+    (["--repeats", "0"], "--repeats must be at least 1"),
+])
+def test_collection_benchmark_refuses_bad_arguments(capsys, argv, message):
+    from benchmarks import collection
+    with pytest.raises(SystemExit):
+        collection.main(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_collection_mode_table_by_hand():
+    from benchmarks import collection
+    run = lambda s: {"groups_collected": 1000, "ticks": 50, "collect_time_s": s}
+    lines = collection.mode_table({"waits for storing": [run(2.0)], "dispatches ahead": [run(1.6)]})
+    assert lines[2] == "| waits for storing | 1000 | 50 | 2.00 | 500.0 |"
+    assert lines[3] == "| dispatches ahead | 1000 | 50 | 1.60 | 625.0 |"
+    assert lines[-1] == "Dispatching ahead: 1.25x the groups/s of waiting, same run."

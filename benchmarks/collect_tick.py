@@ -4,6 +4,7 @@
     python -m benchmarks.collect_tick --preset tiny --ticks 1                          # CPU smoke
     python -m benchmarks.collect_tick --preset paper --trace $OUT/trace   # + a profiler trace of 2 whole ticks
     python -m benchmarks.collect_tick --preset paper --num-envs 64        # how a tick scales with the batch
+    python -m benchmarks.collect_tick --preset paper --advance 200        # timed mid-collection, not at reset
 
 Builds the preset's collector for its first window of scenes (the envs, programs and padding a
 training run uses) and times, each compiled alone and run ``--ticks`` times on the same state:
@@ -15,6 +16,10 @@ same state each call. The whole tick minus the three parts is what the tick does
 (drawing the noise, the pick and gather, the stored groups' casts) less what one program
 saves against three (two dispatches, fusion across the parts, outputs such as the chain's
 noise the tick drops). Throughput is observation groups per second (B envs per tick).
+
+``--advance N`` first runs the tick N times from the reset (the executed picks move the robots;
+ended episodes restart as in a collection) and times every part from the state reached: robots
+in motion, some in contact, whose physics and MPC loops may run longer than at the reset.
 """
 from __future__ import annotations
 
@@ -35,9 +40,9 @@ from jaxnav.collect import Collector, candidate_rewards, policy_observation
 PARTS = ("tick", "sampler", "reward", "env step")
 
 
-def parts(cfg: train.TrainConfig, policy: str | None) -> tuple[dict, dict, dict]:
+def parts(cfg: train.TrainConfig, policy: str | None, advance: int = 0) -> tuple[dict, dict, dict]:
     """({part: zero-argument call} of one window's tick and its parts, {part: a call to make
-    before timing it}, {envs, device, source}).
+    before timing it}, {envs, device, source, advance}), on the state ``advance`` ticks after the reset.
 
     The sampler part draws the tick's own noise, so its candidates, and the reward part's
     rewards made from them, are the tick's."""
@@ -48,6 +53,9 @@ def parts(cfg: train.TrainConfig, policy: str | None) -> tuple[dict, dict, dict]
     device = jax.devices()[0]
     params = jax.device_put(params, device)
     state = jax.device_put(reset(jax.random.split(jax.random.key(0), c.num_envs), scene_batch, pools), device)
+    advance_key = jax.random.key(2)
+    for t in range(advance):
+        state = tick(params, state, jax.random.fold_in(advance_key, t))[0]
     key = jax.random.key(1)
     noise = sampler.draw_noise(jax.random.split(key)[0], pcfg, c.num_envs, pcfg.num_samples)  # the tick's k_noise
     sample = jax.jit(lambda p, o, z: sampler.sample(p, pcfg, policy_observation(o, pcfg), z, precision=c.precision,
@@ -58,13 +66,15 @@ def parts(cfg: train.TrainConfig, policy: str | None) -> tuple[dict, dict, dict]
     samples = functools.cache(lambda: sample(params, state.obs, noise))
     calls = {"tick": lambda: tick(params, state, key), "sampler": lambda: sample(params, state.obs, noise),
              "reward": lambda: rewards(samples(), state.obs), "env step": lambda: step(state, ahead)}
-    return calls, {"reward": samples}, {"envs": c.num_envs, "device": device.device_kind, "source": source}
+    return calls, {"reward": samples}, {"envs": c.num_envs, "device": device.device_kind, "source": source,
+                                            "advance": advance}
 
 
-def bench(cfg: train.TrainConfig, policy: str | None, ticks: int, trace: str | None = None) -> dict:
+def bench(cfg: train.TrainConfig, policy: str | None, ticks: int, trace: str | None = None,
+          advance: int = 0) -> dict:
     """{part: (first call s incl. compiling, median s)} of `parts`, each printed as it is timed
-    (a call cut off by its time limit keeps those), plus ``envs``, ``device`` and ``source``."""
-    calls, before, out = parts(cfg, policy)
+    (a call cut off by its time limit keeps those), plus ``envs``, ``device``, ``source`` and ``advance``."""
+    calls, before, out = parts(cfg, policy, advance)
     for name, fn in calls.items():
         if name in before:  # e.g. the reward's candidates: its first call then compiles the reward alone
             jax.block_until_ready(before[name]())
@@ -81,7 +91,10 @@ def table(r: dict, preset: str, ticks: int) -> list[str]:
     """The Markdown section of one `bench` result."""
     whole = r["tick"][1]
     lines = [f"### Collection tick, preset `{preset}`, policy `{r['source']}` on {r['device']} ({time.strftime('%Y-%m-%d')})",
-             "", f"{r['envs']} envs, median of {ticks} calls after the compiling one.", "",
+             "", f"{r['envs']} envs, median of {ticks} calls after the compiling one, "
+                 + (f"from the state {r['advance']} ticks after the reset (the tick compiled while advancing, so its "
+                    "first call is a compiled one)." if r["advance"] else "from the reset state."),
+             "",
              "| part | first call s | ms / tick | share of the tick | groups/s |", "|---|---|---|---|---|"]
     for name in PARTS:
         first, median = r[name]
@@ -96,10 +109,13 @@ def main(argv=None):
     ap = parser(__doc__)
     ap.add_argument("--ticks", type=int, default=20)
     ap.add_argument("--trace", help="directory for a profiler trace of two whole ticks (Perfetto JSON)")
+    ap.add_argument("--advance", type=int, default=0, help="ticks to run from the reset before timing (default 0)")
     args = ap.parse_args(argv)
     if args.ticks < 1:
         ap.error(f"--ticks must be at least 1, got {args.ticks}")
-    r = bench(preset(ap, args), args.policy, args.ticks, args.trace)
+    if args.advance < 0:
+        ap.error(f"--advance must be at least 0, got {args.advance}")
+    r = bench(preset(ap, args), args.policy, args.ticks, args.trace, args.advance)
     lines = table(r, args.preset, args.ticks)
     for path in sorted(Path(args.trace).rglob("perfetto_trace.json.gz")) if args.trace else []:
         lines += ["", f"Longest events of two whole ticks ({path.name}):", "", "| event | total ms | count |",

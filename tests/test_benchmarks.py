@@ -123,6 +123,16 @@ def test_collect_tick_benchmark_times_the_tick_and_its_parts(capsys):
     assert "The whole tick minus its three parts:" in out
 
 
+def test_collect_tick_advances_the_state_before_timing():
+    """``advance`` ticks from the reset: the timed tick starts where the robots got to."""
+    from benchmarks import collect_tick
+    from jaxnav import train
+    cfg = train.tiny()
+    steps = {n: np.asarray(collect_tick.parts(cfg, None, advance=n)[0]["tick"]()[0].env.steps) for n in (0, 3)}
+    np.testing.assert_array_equal(steps[0], 1)  # one tick from the reset
+    np.testing.assert_array_equal(steps[3], 4)  # tiny episodes last up to 30 ticks; none ends in these 4
+
+
 def test_collect_tick_benchmark_refuses_no_ticks(capsys):
     from benchmarks import collect_tick
     with pytest.raises(SystemExit):
@@ -131,6 +141,9 @@ def test_collect_tick_benchmark_refuses_no_ticks(capsys):
     with pytest.raises(SystemExit):
         collect_tick.main(["--num-envs", "0"])
     assert "--num-envs must be at least 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        collect_tick.main(["--advance", "-1"])
+    assert "--advance must be at least 0, got -1" in capsys.readouterr().err
 
 
 def test_collect_tick_parts_compute_what_the_tick_computes():

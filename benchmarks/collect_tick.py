@@ -5,6 +5,7 @@
     python -m benchmarks.collect_tick --preset paper --trace $OUT/trace   # + a profiler trace of 2 whole ticks
     python -m benchmarks.collect_tick --preset paper --num-envs 64        # how a tick scales with the batch
     python -m benchmarks.collect_tick --preset paper --advance 200        # timed mid-collection, not at reset
+    python -m benchmarks.collect_tick --preset paper --precision tf32-reduce   # another sampler precision
 
 Builds the preset's collector for its first window of scenes (the envs, programs and padding a
 training run uses) and times, each compiled alone and run ``--ticks`` times on the same state:
@@ -67,7 +68,7 @@ def parts(cfg: train.TrainConfig, policy: str | None, advance: int = 0) -> tuple
     calls = {"tick": lambda: tick(params, state, key), "sampler": lambda: sample(params, state.obs, noise),
              "reward": lambda: rewards(samples(), state.obs), "env step": lambda: step(state, ahead)}
     return calls, {"reward": samples}, {"envs": c.num_envs, "device": device.device_kind, "source": source,
-                                            "advance": advance}
+                                            "advance": advance, "precision": c.precision}
 
 
 def bench(cfg: train.TrainConfig, policy: str | None, ticks: int, trace: str | None = None,
@@ -91,7 +92,7 @@ def table(r: dict, preset: str, ticks: int) -> list[str]:
     """The Markdown section of one `bench` result."""
     whole = r["tick"][1]
     lines = [f"### Collection tick, preset `{preset}`, policy `{r['source']}` on {r['device']} ({time.strftime('%Y-%m-%d')})",
-             "", f"{r['envs']} envs, median of {ticks} calls after the compiling one, "
+             "", f"{r['envs']} envs, precision {r['precision']}, median of {ticks} calls after the compiling one, "
                  + (f"from the state {r['advance']} ticks after the reset (the tick compiled while advancing, so its "
                     "first call is a compiled one)." if r["advance"] else "from the reset state."),
              "",
@@ -110,12 +111,17 @@ def main(argv=None):
     ap.add_argument("--ticks", type=int, default=20)
     ap.add_argument("--trace", help="directory for a profiler trace of two whole ticks (Perfetto JSON)")
     ap.add_argument("--advance", type=int, default=0, help="ticks to run from the reset before timing (default 0)")
+    ap.add_argument("--precision", choices=sorted(sampler.PRECISIONS),
+                    help="the sampler's precision, and the update's as a run would need (default: the preset's)")
     args = ap.parse_args(argv)
     if args.ticks < 1:
         ap.error(f"--ticks must be at least 1, got {args.ticks}")
     if args.advance < 0:
         ap.error(f"--advance must be at least 0, got {args.advance}")
-    r = bench(preset(ap, args), args.policy, args.ticks, args.trace, args.advance)
+    cfg = preset(ap, args)
+    if args.precision is not None:
+        cfg = train.replace_nested(cfg, collect__precision=args.precision, update__precision=args.precision)
+    r = bench(cfg, args.policy, args.ticks, args.trace, args.advance)
     lines = table(r, args.preset, args.ticks)
     for path in sorted(Path(args.trace).rglob("perfetto_trace.json.gz")) if args.trace else []:
         lines += ["", f"Longest events of two whole ticks ({path.name}):", "", "| event | total ms | count |",

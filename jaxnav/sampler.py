@@ -24,8 +24,10 @@ from jaxnav.model.navdp import NavDP
 
 TASKS = ("pointgoal", "imagegoal", "pixelgoal", "nogoal")
 PRECISIONS = {"float32": (jnp.float32, "highest"), "tf32": (jnp.float32, "tensorfloat32"),
-              "bf16": (jnp.bfloat16, "default"), "bf16-cudnn": (jnp.bfloat16, "default")}
-ATTENTION = {"bf16-cudnn": "cudnn"}  # precisions with a fused attention kernel (the rest: einsum)
+              "tf32-reduce": (jnp.float32, "tensorfloat32"), "bf16": (jnp.bfloat16, "default"),
+              "bf16-reduce": (jnp.bfloat16, "default"), "bf16-cudnn": (jnp.bfloat16, "default")}
+# precisions whose attention is not the default einsum kernel (`layers.attention_kernel`)
+ATTENTION = {"bf16-cudnn": "cudnn", "tf32-reduce": "reduce", "bf16-reduce": "reduce"}
 SHORT_TRAJECTORY_M = 0.5  # point/image/pixel goal: shorter candidates keep only their third channel
 NOGOAL_SHORT_M = 1.0  # no goal: shorter candidates are penalised before the pick
 NOGOAL_PENALTY = 10.0
@@ -81,6 +83,7 @@ def precision_scope(precision: str):
     """The matmul precision and attention kernel of ``precision`` for the computations traced inside.
 
     ``bf16-cudnn`` is ``bf16`` with cuDNN's fused attention (`layers.attention_kernel`); it needs a GPU.
+    ``tf32-reduce`` and ``bf16-reduce`` are ``tf32`` and ``bf16`` with the ``reduce`` attention kernel.
     """
     matmul = _precision_setting(precision)[1]
     kernel = ATTENTION.get(precision, "einsum")

@@ -174,6 +174,41 @@ def test_the_whole_sampler_traced_with_the_fused_kernel_gives_the_same_samples(s
     np.testing.assert_allclose(critic, out.critic, atol=1e-5, rtol=1e-5)
 
 
+def test_reduce_attention_kernel_matches_the_einsum_one():
+    """Products reduced over the head dim, heads last: the same attention as the einsum kernel,
+    with shared keys/values, the causal bias and a per-head bias [H, T, S]; bf16 inputs within
+    bf16 rounding."""
+    from jaxnav.model.layers import attend, attention_kernel, causal_bias
+
+    kq, kk, kv, kb = jax.random.split(jax.random.key(4), 4)
+    q = jax.random.normal(kq, (2, 3, 6, 4, 8))
+    k, v = jax.random.normal(kk, (2, 1, 5, 4, 8)), jax.random.normal(kv, (2, 1, 5, 4, 8))
+    biases = (None, causal_bias(6)[:, :5], jax.random.normal(kb, (4, 6, 5)))
+    with jax.default_matmul_precision("highest"):
+        for bias in biases:
+            ref = attend(q, k, v, bias)
+            with attention_kernel("reduce"):
+                out = jax.jit(lambda *a: attend(*a, bias=bias))(q, k, v)
+            assert out.shape == ref.shape == (2, 3, 6, 4, 8)
+            np.testing.assert_allclose(out, ref, atol=2e-6, rtol=0)
+        low = [x.astype(jnp.bfloat16) for x in (q, k, v)]
+        ref = attend(*low, causal_bias(6)[:, :5]).astype(jnp.float32)
+        with attention_kernel("reduce"):
+            out = attend(*low, causal_bias(6)[:, :5])
+        assert out.dtype == jnp.bfloat16
+        np.testing.assert_allclose(out.astype(jnp.float32), ref, atol=3e-2, rtol=0)
+
+
+def test_the_reduce_precision_samples_what_the_default_one_does(setup):
+    """``tf32-reduce`` (on the CPU: float32 matmuls) gives the samples and critic of ``tf32``."""
+    params, obs, noise, _ = setup
+    ref = sampler.sample(params, CFG, obs, noise, precision="tf32")
+    out = sampler.sample(params, CFG, obs, noise, precision="tf32-reduce")
+    np.testing.assert_allclose(out.actions, ref.actions, atol=1e-4, rtol=0)
+    np.testing.assert_allclose(out.critic, ref.critic, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(out.chain.log_prob, ref.chain.log_prob, atol=1e-3, rtol=1e-5)
+
+
 @pytest.mark.skipif(jax.default_backend() == "gpu", reason="the refusal is for backends without cuDNN")
 def test_the_cudnn_precision_is_refused_without_a_gpu(setup):
     params, obs, noise, _ = setup

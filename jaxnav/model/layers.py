@@ -23,13 +23,15 @@ def layer_norm(eps: float, name: str | None = None) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=eps, use_fast_variance=False, name=name)
 
 
-ATTENTION_KERNELS = ("einsum", "xla", "cudnn")
+ATTENTION_KERNELS = ("einsum", "reduce", "xla", "cudnn")
 _KERNEL = contextvars.ContextVar("jaxnav_attention_kernel", default="einsum")
 
 
 @contextlib.contextmanager
 def attention_kernel(kernel: str) -> Iterator[None]:
-    """The kernel `attend` traces inside: ``einsum`` (default: float32 logits and softmax) or
+    """The kernel `attend` traces inside: ``einsum`` (default: float32 logits and softmax),
+    ``reduce`` (the same sums as broadcast products reduced over the head dimension, with the
+    heads kept last: no head transposes and no matmuls, for small heads and short sequences), or
     ``jax.nn.dot_product_attention``'s ``xla`` or ``cudnn`` (fused; bf16 on a GPU only).
     Read at trace time: a jitted caller must be keyed on it (`jaxnav.sampler` keys it on the
     precision name)."""
@@ -49,6 +51,8 @@ def attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray, bias: jnp.ndarray | N
     Logits and softmax are computed in float32 (with the default ``einsum`` kernel, see
     `attention_kernel`). Returns [..., T, H, hd].
     """
+    if _KERNEL.get() == "reduce":
+        return _reduce_attend(q, k, v, bias)
     if _KERNEL.get() != "einsum":
         return _fused_attend(q, k, v, bias, _KERNEL.get())
     scale = q.shape[-1] ** -0.5
@@ -58,6 +62,27 @@ def attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray, bias: jnp.ndarray | N
         logits = logits + bias
     weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     return jnp.einsum("...hts,...shd->...thd", weights, v)
+
+
+def _reduce_attend(q, k, v, bias) -> jnp.ndarray:
+    """`attend` with logits [..., T, S, H] = sum over hd of q k and the output a sum over S of
+    weights x v (both in float32): elementwise products and reductions that XLA fuses, heads last
+    throughout."""
+    scale = q.shape[-1] ** -0.5
+    qf, kf = (q * jnp.asarray(scale, q.dtype)).astype(jnp.float32), k.astype(jnp.float32)
+    logits = jnp.sum(qf[..., :, None, :, :] * kf[..., None, :, :, :], axis=-1)
+    if bias is not None:
+        logits = logits + _heads_last(bias)
+    weights = jax.nn.softmax(logits, axis=-2).astype(v.dtype).astype(jnp.float32)  # rounded as einsum's
+    out = jnp.sum(weights[..., None] * v.astype(jnp.float32)[..., None, :, :, :], axis=-3)
+    return out.astype(v.dtype)
+
+
+def _heads_last(bias: jnp.ndarray) -> jnp.ndarray:
+    """A bias broadcastable to [..., H, T, S] as one broadcastable to [..., T, S, H]."""
+    if bias.ndim < 3:
+        return bias[..., None]
+    return jnp.moveaxis(bias, -3, -1)
 
 
 def _fused_attend(q, k, v, bias, implementation: str) -> jnp.ndarray:

@@ -83,7 +83,8 @@ def precision_scope(precision: str):
     """The matmul precision and attention kernel of ``precision`` for the computations traced inside.
 
     ``bf16-cudnn`` is ``bf16`` with cuDNN's fused attention (`layers.attention_kernel`); it needs a GPU.
-    ``tf32-reduce`` and ``bf16-reduce`` are ``tf32`` and ``bf16`` with the ``reduce`` attention kernel.
+    ``tf32-reduce`` and ``bf16-reduce`` are ``tf32`` and ``bf16`` with the ``reduce`` attention kernel
+    (the decoder's short attentions by products and reductions; the encoders keep their matmuls).
     """
     matmul = _precision_setting(precision)[1]
     kernel = ATTENTION.get(precision, "einsum")

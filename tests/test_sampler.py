@@ -199,6 +199,19 @@ def test_reduce_attention_kernel_matches_the_einsum_one():
         np.testing.assert_allclose(out.astype(jnp.float32), ref, atol=3e-2, rtol=0)
 
 
+def test_reduce_attention_keeps_matmuls_for_long_sequences():
+    """T x S at `REDUCE_MAX_PAIRS` or more (an encoder's patches) still attends by einsum."""
+    from jaxnav.model import layers
+
+    def dots(t, s):
+        q, kv = jnp.zeros((1, t, 2, 4)), jnp.zeros((1, s, 2, 4))
+        with layers.attention_kernel("reduce"):
+            return str(jax.make_jaxpr(layers.attend)(q, kv, kv)).count("dot_general")
+
+    short, long = layers.REDUCE_MAX_PAIRS // 64 - 1, layers.REDUCE_MAX_PAIRS // 64
+    assert dots(64, short) == 0 and dots(64, long) == 2
+
+
 def test_the_reduce_precision_samples_what_the_default_one_does(setup):
     """``tf32-reduce`` (on the CPU: float32 matmuls) gives the samples and critic of ``tf32``."""
     params, obs, noise, _ = setup

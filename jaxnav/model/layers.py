@@ -24,6 +24,7 @@ def layer_norm(eps: float, name: str | None = None) -> nn.LayerNorm:
 
 
 ATTENTION_KERNELS = ("einsum", "reduce", "xla", "cudnn")
+REDUCE_MAX_PAIRS = 4096  # `reduce` attends by products only below this T x S (the decoder's); longer: einsum
 _KERNEL = contextvars.ContextVar("jaxnav_attention_kernel", default="einsum")
 
 
@@ -31,7 +32,8 @@ _KERNEL = contextvars.ContextVar("jaxnav_attention_kernel", default="einsum")
 def attention_kernel(kernel: str) -> Iterator[None]:
     """The kernel `attend` traces inside: ``einsum`` (default: float32 logits and softmax),
     ``reduce`` (the same sums as broadcast products reduced over the head dimension, with the
-    heads kept last: no head transposes and no matmuls, for small heads and short sequences), or
+    heads kept last: no head transposes and no matmuls; for short sequences only, T x S below
+    `REDUCE_MAX_PAIRS`, such as the decoder's 24 queries; longer ones use ``einsum``), or
     ``jax.nn.dot_product_attention``'s ``xla`` or ``cudnn`` (fused; bf16 on a GPU only).
     Read at trace time: a jitted caller must be keyed on it (`jaxnav.sampler` keys it on the
     precision name)."""
@@ -51,9 +53,9 @@ def attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray, bias: jnp.ndarray | N
     Logits and softmax are computed in float32 (with the default ``einsum`` kernel, see
     `attention_kernel`). Returns [..., T, H, hd].
     """
-    if _KERNEL.get() == "reduce":
+    if _KERNEL.get() == "reduce" and q.shape[-3] * k.shape[-3] < REDUCE_MAX_PAIRS:
         return _reduce_attend(q, k, v, bias)
-    if _KERNEL.get() != "einsum":
+    if _KERNEL.get() in ("xla", "cudnn"):
         return _fused_attend(q, k, v, bias, _KERNEL.get())
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("...thd,...shd->...hts", q * jnp.asarray(scale, q.dtype), k,

@@ -112,7 +112,8 @@ def main(argv=None):
     ap.add_argument("--trace", help="directory for a profiler trace of two whole ticks (Perfetto JSON)")
     ap.add_argument("--advance", type=int, default=0, help="ticks to run from the reset before timing (default 0)")
     ap.add_argument("--precision", choices=sorted(sampler.PRECISIONS),
-                    help="the sampler's precision, and the update's as a run would need (default: the preset's)")
+                    help="the sampler's precision, the update's alike (and, for bf16, old_logp 'recomputed', "
+                         "as a run needs; default: the preset's)")
     args = ap.parse_args(argv)
     if args.ticks < 1:
         ap.error(f"--ticks must be at least 1, got {args.ticks}")
@@ -120,7 +121,10 @@ def main(argv=None):
         ap.error(f"--advance must be at least 0, got {args.advance}")
     cfg = preset(ap, args)
     if args.precision is not None:
-        cfg = train.replace_nested(cfg, collect__precision=args.precision, update__precision=args.precision)
+        # as a run would set it: a bf16 collection needs the update to recompute the old log-probs
+        old_logp = "recomputed" if args.precision.startswith("bf16") else cfg.grpo.old_logp
+        cfg = train.replace_nested(cfg, collect__precision=args.precision, update__precision=args.precision,
+                                   grpo__old_logp=old_logp)
     r = bench(cfg, args.policy, args.ticks, args.trace, args.advance)
     lines = table(r, args.preset, args.ticks)
     for path in sorted(Path(args.trace).rglob("perfetto_trace.json.gz")) if args.trace else []:

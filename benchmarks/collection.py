@@ -63,7 +63,8 @@ def time_env_counts(collectors: dict[int, Collector], params, scenes, capacity: 
 
 
 def env_count_table(runs: dict[int, list[dict]]) -> list[str]:
-    """Rows of the env-count comparison (medians over the repeats) and the ratio line."""
+    """Rows of the env-count comparison: medians over the repeats, and each count's groups/s as a
+    ratio to the first count's."""
     rate = {n: statistics.median(r["groups_collected"] / r["collect_time_s"] for r in rs) for n, rs in runs.items()}
     base = next(iter(runs))
     versus = f"vs {base} envs" if base > 1 else "vs 1 env"

@@ -84,7 +84,8 @@ def precision_scope(precision: str):
 
     ``bf16-cudnn`` is ``bf16`` with cuDNN's fused attention (`layers.attention_kernel`); it needs a GPU.
     ``tf32-reduce`` and ``bf16-reduce`` are ``tf32`` and ``bf16`` with the ``reduce`` attention kernel
-    (the decoder's short attentions by products and reductions; the encoders keep their matmuls).
+    (attentions with T x S under `layers.REDUCE_MAX_PAIRS` by float32 products and reductions, the
+    longer ones, such as the ViTs', by matmuls).
     """
     matmul = _precision_setting(precision)[1]
     kernel = ATTENTION.get(precision, "einsum")

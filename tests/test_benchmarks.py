@@ -114,9 +114,9 @@ def test_env_step_benchmark_reports_medians_over_windows():
 
 def test_collect_tick_benchmark_times_the_tick_and_its_parts(capsys):
     from benchmarks import collect_tick
-    collect_tick.main(["--preset", "tiny", "--ticks", "1", "--num-envs", "3", "--precision", "tf32-reduce"])
+    collect_tick.main(["--preset", "tiny", "--ticks", "1", "--num-envs", "3", "--precision", "bf16-reduce"])
     out = capsys.readouterr().out
-    assert "3 envs, precision tf32-reduce, median of 1 calls" in out
+    assert "3 envs, precision bf16-reduce, median of 1 calls" in out
     rows = {r.split(" | ")[0][2:]: r.split(" | ") for r in out.splitlines() if r.startswith("| ") and "---" not in r}
     assert list(rows)[1:] == list(collect_tick.PARTS)  # after the header
     assert all(float(rows[p][2]) > 0 for p in collect_tick.PARTS) and rows["tick"][3] == "1.00"

@@ -196,7 +196,7 @@ def test_reduce_attention_kernel_matches_the_einsum_one():
         with attention_kernel("reduce"):
             out = attend(*low, causal_bias(6)[:, :5])
         assert out.dtype == jnp.bfloat16
-        np.testing.assert_allclose(out.astype(jnp.float32), ref, atol=3e-2, rtol=0)
+        np.testing.assert_allclose(out.astype(jnp.float32), ref, atol=2e-3, rtol=0)
 
 
 def test_reduce_attention_keeps_matmuls_for_long_sequences():

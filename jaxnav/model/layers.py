@@ -24,7 +24,7 @@ def layer_norm(eps: float, name: str | None = None) -> nn.LayerNorm:
 
 
 ATTENTION_KERNELS = ("einsum", "reduce", "xla", "cudnn")
-REDUCE_MAX_PAIRS = 4096  # `reduce` attends by products only below this T x S (the decoder's); longer: einsum
+REDUCE_MAX_PAIRS = 4096  # `reduce` attends by products only below this T x S; longer attentions: einsum
 _KERNEL = contextvars.ContextVar("jaxnav_attention_kernel", default="einsum")
 
 
@@ -32,8 +32,10 @@ _KERNEL = contextvars.ContextVar("jaxnav_attention_kernel", default="einsum")
 def attention_kernel(kernel: str) -> Iterator[None]:
     """The kernel `attend` traces inside: ``einsum`` (default: float32 logits and softmax),
     ``reduce`` (the same sums as broadcast products reduced over the head dimension, with the
-    heads kept last: no head transposes and no matmuls; for short sequences only, T x S below
-    `REDUCE_MAX_PAIRS`, such as the decoder's 24 queries; longer ones use ``einsum``), or
+    heads kept last: no head transposes and no matmuls, in float32 whatever the matmul precision;
+    for attentions with T x S below `REDUCE_MAX_PAIRS`, whichever module they are in: at NavDP
+    and navdp-small size the decoder's and, at navdp-small, the fusion former's self-attention;
+    longer ones use ``einsum``), or
     ``jax.nn.dot_product_attention``'s ``xla`` or ``cudnn`` (fused; bf16 on a GPU only).
     Read at trace time: a jitted caller must be keyed on it (`jaxnav.sampler` keys it on the
     precision name)."""

@@ -20,13 +20,18 @@ python -c "import jax, mujoco, mujoco.mjx, trimesh, matplotlib, jaxnav, mjx_envs
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 # call at the end of a job: the cache back to this machine in pieces of 15 MB (a returned file
 # holds at most 16 MiB), newest entries first (this call's programs) up to what a later call can
-# carry beside the tree (committed run states included) and .whl/core: 64 MiB in all, 2 MB spare
+# carry beside the tree and .whl/core: 64 MiB in all, 2 MB spare; the tree as it will be once this
+# call's run states ($OUT/run_state, packed before this) replace the committed ones
 pack_cache() {
   python - <<'PY' && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.
 import os, tarfile
 size = lambda p: sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(p) for f in fs) if os.path.isdir(p) else os.path.getsize(p)
 local = {".git", ".whl", "runs", "__pycache__", ".pytest_cache"}  # not carried (or carried apart: .whl/core)
 tree = sum(size(e.path) for e in os.scandir(".") if e.name not in local and not e.name.endswith(".egg-info"))
+states = os.path.join(os.environ["OUT"], "run_state")
+for name in [n for n in os.listdir(states) if n.endswith(".tgz")] if os.path.isdir(states) else []:
+    committed = os.path.join("experiments/run_state", name)
+    tree += size(os.path.join(states, name)) - (size(committed) if os.path.exists(committed) else 0)
 root, budget = "/tmp/jaxcache", 64 * 2**20 - tree - size(".whl/core") - 2_000_000
 kept, used = [], 0
 for name in sorted(os.listdir(root), key=lambda n: -os.path.getmtime(os.path.join(root, n))):

@@ -35,15 +35,22 @@ def parse(argv=None):
                     "after the run stops goes to the pretrained evaluations")
     ap.add_argument("--eval-precision", choices=sorted(sampler.PRECISIONS), help="the evaluations' sampler precision (default: the protocol's); parts "
                     "record it, so parts made with another are run again, never mixed")
+    ap.add_argument("--micro-groups", type=int, help="run: groups per gradient-accumulation step of the GRPO "
+                    "updates (default: the preset's); the same gradient up to rounding, so resumed runs take it "
+                    "too, and each iteration logs the one it ran with")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
     return ap.parse_args(argv)
 
 
 def protocol_of(args) -> main_result.Protocol:
-    """The protocol the command line names: the default one, with its policy and precision overridden."""
+    """The protocol the command line names: the default one, with its policy, evaluation precision
+    and update micro-batch overridden."""
     protocol = main_result.Protocol(policy=args.policy or "pretrained:navdp_small")
     if args.eval_precision:
         protocol = dataclasses.replace(protocol, eval_precision=args.eval_precision)
+    if args.micro_groups:
+        protocol = dataclasses.replace(protocol, train_overrides={
+            **protocol.train_overrides, "update__micro_groups": args.micro_groups})
     return protocol
 
 

@@ -48,6 +48,9 @@ from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_m
 
 SNAPSHOT_S = 60.0  # seconds between snapshots of a collection in progress; no iteration starts closer to a deadline
 _EXTREMES = {"ratio_min": np.min, "ratio_max": np.max, "adv_abs_max": np.max}
+# settings that change how a run computes, not what (the same numbers up to rounding): a resumed run
+# may take others, and each iteration's record logs the ones it ran with
+EXECUTION_SETTINGS = {"update": ("micro_groups",)}
 PLOT_KEYS = ["mean_reward", "success_rate", "best_score", "loss", "approx_kl", "clip_fraction", "zero_spread_fraction"]
 
 
@@ -72,7 +75,7 @@ class TrainConfig:
         if self.grpo.old_logp == "stored" and (self.collect.precision != self.update.precision
                                                or self.collect.precision.startswith("bf16")):
             raise ValueError(
-                f"grpo.old_logp='stored' needs the collection and the update to compute alike, not bf16: got "
+                f"grpo.old_logp='stored' needs the collection and the update at one precision, not a bf16 one: got "
                 f"collect.precision={self.collect.precision!r}, update.precision={self.update.precision!r} (the "
                 "first ratio would not be 1); make them equal or use old_logp='recomputed'")
 
@@ -343,7 +346,8 @@ class Trainer:
         t0 = time.perf_counter()
         if not self._await_compiling(None if self.deadline is None else max(0.0, self.deadline - time.monotonic())):
             raise DeadlineReached(f"iteration {it} collected; the update's compile did not end by the deadline")
-        record |= self._update(it, keys)
+        record |= self._update(it, keys) | {f: getattr(getattr(self.cfg, k), f)
+                                            for k, fs in EXECUTION_SETTINGS.items() for f in fs}
         if self.compile_s is not None:  # compiled while collecting: what an update compiling itself adds
             record["update_compile_s"], self.compile_s = self.compile_s, None
         self.updated_here = True
@@ -544,8 +548,9 @@ def _resumable_run(run_dir) -> dict | None:
 
 def check_resumable(run: dict, cfg: TrainConfig, source: str, params, run_dir) -> None:
     """ValueError unless the policy is the run's own (same source, or same parameters found
-    elsewhere: `policy_digest`) and ``cfg`` its settings in all but ``iterations`` (a run may be extended)."""
-    theirs, mine = run["train"], json.loads(json.dumps(to_dict(cfg)))
+    elsewhere: `policy_digest`) and ``cfg`` its settings in all but ``iterations`` (a run may be
+    extended) and the `EXECUTION_SETTINGS`."""
+    theirs, mine = _what_it_computes(run["train"]), _what_it_computes(json.loads(json.dumps(to_dict(cfg))))
     differ = sorted(k for k in theirs.keys() | mine.keys() if k != "iterations" and theirs.get(k) != mine.get(k))
     if differ:
         raise ValueError(f"cannot resume {run_dir}: its settings differ in {', '.join(differ)} "
@@ -556,6 +561,12 @@ def check_resumable(run: dict, cfg: TrainConfig, source: str, params, run_dir) -
                              "started from (its frozen layers would change)")
         raise ValueError(f"cannot resume {run_dir}: it was started from other parameters "
                          f"({run['policy_source']!r}); leave the policy out to resume with its own")
+
+
+def _what_it_computes(settings: dict) -> dict:
+    """A run's settings (``to_dict`` of its `TrainConfig`) without the `EXECUTION_SETTINGS`."""
+    return {k: {f: x for f, x in v.items() if f not in EXECUTION_SETTINGS[k]} if k in EXECUTION_SETTINGS else v
+            for k, v in settings.items()}
 
 
 def replace_nested(cfg, **overrides):

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from jaxnav import main_result
+from jaxnav import main_result, train
 
 TINY = main_result.Protocol(
     policy="random:tiny:0", families={"cluttered-easy": ("tiny", ("a", "b"))}, seeds=(7,),
@@ -151,6 +151,17 @@ def test_cli_overrides_the_evaluations_precision_and_nothing_else():
     assert {**vars(picked), "eval_precision": "bf16"} == vars(default)
 
 
+def test_cli_micro_groups_override_every_runs_update_and_nothing_else():
+    from experiments.main_result import parse, protocol_of
+    default, picked = protocol_of(parse(["status"])), protocol_of(parse(["run", "--micro-groups", "64"]))
+    assert default.train_config("cluttered-hard", 42).update.micro_groups == 16
+    for family in ("cluttered-hard", "home"):
+        cfg = picked.train_config(family, 42)
+        assert cfg.update.micro_groups == 64 and cfg.seed == 42
+        assert cfg == train.replace_nested(default.train_config(family, 42), update__micro_groups=64)
+    assert {**vars(picked), "train_overrides": {}} == vars(default)
+
+
 def test_cli_run_passes_pretrained_only_and_final_call(monkeypatch, tmp_path):
     from experiments.main_result import main
     seen = []
@@ -162,7 +173,6 @@ def test_cli_run_passes_pretrained_only_and_final_call(monkeypatch, tmp_path):
 
 
 def test_a_final_call_spends_what_a_stopped_run_leaves_on_the_pretrained_evaluations(tmp_path, monkeypatch):
-    from jaxnav import train
     calls = []
     monkeypatch.setattr(train, "train", lambda cfg, run_dir, **kw: calls.append((cfg.seed, kw["whole_iterations"])))
     two_seeds = main_result.Protocol(**{**TINY.__dict__, "seeds": (7, 8)})
@@ -196,7 +206,6 @@ def test_a_metrics_line_cut_short_does_not_break_status(tmp_path):
 
 
 def test_a_diverged_run_is_recorded_and_the_protocol_goes_on(tmp_path, monkeypatch):
-    from jaxnav import train
 
     def diverge(cfg, run_dir, **kw):
         raise train.TrainingDiverged("iteration 0: non-finite GRPO update")

@@ -43,6 +43,7 @@ def test_tiny_preset_runs_two_iterations_and_reward_rises(tiny_run):
     assert all(max(r["scores"]) > r["start_score"] for r in records)
     lines = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [l["iteration"] for l in lines] == [0, 1] and all("mean_reward" in l for l in lines)
+    assert all(l["micro_groups"] == 8 for l in lines)  # the execution settings it ran with
     assert (run_dir / "metrics.png").exists() and (run_dir / "best").is_dir() and (run_dir / "tb").is_dir()
     cfg = train.tiny()
     for r in records:  # exactly E epochs of minibatches; a score after each chunk of U
@@ -206,6 +207,12 @@ def test_resume_refuses_other_settings_or_other_parameters(tiny_run, tmp_path):
         shutil.copytree(src, dst) if src.is_dir() else shutil.copy(src, dst)
     with pytest.raises(ValueError, match="settings differ in seed"):
         train.train(dataclasses.replace(train.tiny(), seed=5), tmp_path, resume=True)
+    # another micro-batch computes the same gradient (an execution setting); another precision does not
+    run, (_, params, source) = json.loads((tmp_path / "run.json").read_text()), train.initial_policy(train.tiny(), None)
+    train.check_resumable(run, train.replace_nested(train.tiny(), update__micro_groups=4), source, params, tmp_path)
+    other = train.replace_nested(train.tiny(), collect__precision="float32", update__precision="float32")
+    with pytest.raises(ValueError, match="settings differ in collect, update"):
+        train.check_resumable(run, other, source, params, tmp_path)
     with pytest.raises(ValueError, match="started from other parameters"):
         train.train(train.tiny(), tmp_path, policy="random:tiny:1", resume=True)
     run = json.loads((tmp_path / "run.json").read_text())

@@ -1,4 +1,5 @@
 source experiments/gpu_jobs/env.sh
+source experiments/gpu_jobs/snapshot.sh
 # A GRPO run spans calls and sessions: its resume state (run.json, metrics, last checkpoint) is
 # committed as experiments/run_state/NAME.tgz and unpacked here unless runs/main/NAME is already
 # on this machine (still warm: that one, buffer and collection snapshot included, goes on).
@@ -9,10 +10,10 @@ for t in experiments/run_state/*.tgz; do
   if [ -d "runs/main/$name" ]; then echo "run $name: the one on this machine goes on"
   else tar xzf "$t" && echo "run $name: resumed from $t"; fi
 done
+restore_results
 # usage: bash j5_main.sh [SECONDS [MAIN_RESULT_ARGS...]]: main_result run under timeout SECONDS (default 540)
 limit=${1:-540}; shift
 mins=$(python -c "print(($limit - 20) / 60)")
-source experiments/gpu_jobs/snapshot.sh
 ( snapshot_every 60; snapper=$!  # a call cut off by the device time still returns what it finished
   timeout $limit python -m experiments.main_result run --max-minutes $mins "$@"
   kill $snapper; wait $snapper

@@ -66,3 +66,16 @@ def test_a_job_command_parses(monkeypatch, script, module, argv):
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_args)
     with pytest.raises(Parsed):
         importlib.import_module(module).main(argv)
+
+
+def test_the_cache_priorities_name_functions_the_code_jits():
+    """`pack_cache`'s program lists in env.sh (jax names a cache entry ``jit_NAME-...`` after
+    the jitted function) name functions that the packages define: a rename would silently
+    send the next call's programs to the back of the cache."""
+    env = (JOBS / "env.sh").read_text()
+    names = {n for var in ("GRPO_PROGRAMS", "EVAL_PROGRAMS") for n in re.search(rf'{var}="([^"]+)"', env)[1].split()}
+    root = JOBS.parents[1]
+    code = "".join(p.read_text() for pkg in ("jaxnav", "mjx_envs") for p in (root / pkg).glob("*.py"))
+    assert {"jit_tick", "jit_step"} <= names
+    for name in names:
+        assert name.startswith("jit_") and re.search(rf"def {name[4:]}\(", code), name

@@ -22,9 +22,14 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 # holds at most 16 MiB), newest entries first (this call's programs) up to what a later call can
 # carry beside the tree and .whl/core: 64 MiB in all, 2 MB spare; the tree as it will be once this
 # call's run states ($OUT/run_state, packed before this) replace the committed ones
+# `pack_cache PREFIX...` puts the entries of programs named PREFIX... (the next job's, e.g.
+# $GRPO_PROGRAMS) first; newest first among them and among the rest
+GRPO_PROGRAMS="jit_tick jit_scan_update jit_score jit_reset"  # jaxnav.collect's tick, update, train's score, env reset
+EVAL_PROGRAMS="jit_step jit_reset jit_draw_part_noise"  # jaxnav.evaluate's policy step, env reset, noise
 pack_cache() {
-  python - <<'PY' && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.
-import os, tarfile
+  python - "$@" <<'PY' && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.
+import os, sys, tarfile
+first = tuple(p + "-" for p in sys.argv[1:])
 size = lambda p: sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(p) for f in fs) if os.path.isdir(p) else os.path.getsize(p)
 local = {".git", ".whl", "runs", "__pycache__", ".pytest_cache"}  # not carried (or carried apart: .whl/core)
 tree = sum(size(e.path) for e in os.scandir(".") if e.name not in local and not e.name.endswith(".egg-info"))
@@ -34,7 +39,7 @@ for name in [n for n in os.listdir(states) if n.endswith(".tgz")] if os.path.isd
     tree += size(os.path.join(states, name)) - (size(committed) if os.path.exists(committed) else 0)
 root, budget = "/tmp/jaxcache", 64 * 2**20 - tree - size(".whl/core") - 2_000_000
 kept, used = [], 0
-for name in sorted(os.listdir(root), key=lambda n: -os.path.getmtime(os.path.join(root, n))):
+for name in sorted(os.listdir(root), key=lambda n: (not n.startswith(first), -os.path.getmtime(os.path.join(root, n)))):
     n = size(os.path.join(root, name))
     if used + n <= budget:
         kept.append(name)

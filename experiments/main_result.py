@@ -19,6 +19,13 @@ from jaxnav.cli import input_errors
 ROOT = Path(__file__).resolve().parent
 
 
+def _positive(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive number of groups, got {n}")
+    return n
+
+
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("command", choices=["run", "status", "table"])
@@ -35,7 +42,7 @@ def parse(argv=None):
                     "after the run stops goes to the pretrained evaluations")
     ap.add_argument("--eval-precision", choices=sorted(sampler.PRECISIONS), help="the evaluations' sampler precision (default: the protocol's); parts "
                     "record it, so parts made with another are run again, never mixed")
-    ap.add_argument("--micro-groups", type=int, help="run: groups per gradient-accumulation step of the GRPO "
+    ap.add_argument("--micro-groups", type=_positive, help="run: groups per gradient-accumulation step of the GRPO "
                     "updates (default: the preset's); the same gradient up to rounding, so resumed runs take it "
                     "too, and each iteration logs the one it ran with")
     ap.add_argument("--write", action="store_true", help=f"table: write it into {ROOT / 'RESULTS.md'}")
@@ -48,7 +55,7 @@ def protocol_of(args) -> main_result.Protocol:
     protocol = main_result.Protocol(policy=args.policy or "pretrained:navdp_small")
     if args.eval_precision:
         protocol = dataclasses.replace(protocol, eval_precision=args.eval_precision)
-    if args.micro_groups:
+    if args.micro_groups is not None:
         protocol = dataclasses.replace(protocol, train_overrides={
             **protocol.train_overrides, "update__micro_groups": args.micro_groups})
     return protocol

@@ -70,12 +70,14 @@ def test_a_job_command_parses(monkeypatch, script, module, argv):
 
 def test_the_cache_priorities_name_functions_the_code_jits():
     """`pack_cache`'s program lists in env.sh (jax names a cache entry ``jit_NAME-...`` after
-    the jitted function) name functions that the packages define: a rename would silently
+    the jitted function) name functions of the modules that jit them: a rename would silently
     send the next call's programs to the back of the cache."""
     env = (JOBS / "env.sh").read_text()
     names = {n for var in ("GRPO_PROGRAMS", "EVAL_PROGRAMS") for n in re.search(rf'{var}="([^"]+)"', env)[1].split()}
+    where = {"jit_tick": "jaxnav/collect.py", "jit_scan_update": "jaxnav/update.py", "jit_score": "jaxnav/train.py",
+             "jit_reset": "mjx_envs/wrappers.py", "jit_step": "jaxnav/evaluate.py",
+             "jit_draw_part_noise": "jaxnav/evaluate.py"}
+    assert names == set(where)
     root = JOBS.parents[1]
-    code = "".join(p.read_text() for pkg in ("jaxnav", "mjx_envs") for p in (root / pkg).glob("*.py"))
-    assert {"jit_tick", "jit_step"} <= names
-    for name in names:
-        assert name.startswith("jit_") and re.search(rf"def {name[4:]}\(", code), name
+    for name, module in where.items():
+        assert re.search(rf"def {name[4:]}\(", (root / module).read_text()), (name, module)

@@ -160,6 +160,9 @@ def test_cli_micro_groups_override_every_runs_update_and_nothing_else():
         assert cfg.update.micro_groups == 64 and cfg.seed == 42
         assert cfg == train.replace_nested(default.train_config(family, 42), update__micro_groups=64)
     assert {**vars(picked), "train_overrides": {}} == vars(default)
+    for bad in ("0", "-16"):
+        with pytest.raises(SystemExit):
+            parse(["run", "--micro-groups", bad])
 
 
 def test_cli_run_passes_pretrained_only_and_final_call(monkeypatch, tmp_path):

@@ -27,6 +27,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 GRPO_PROGRAMS="jit_tick jit_scan_update jit_score jit_reset"  # jaxnav.collect's tick, update, train's score, env reset
 EVAL_PROGRAMS="jit_step jit_reset jit_draw_part_noise"  # jaxnav.evaluate's policy step, env reset, noise
 pack_cache() {
+  rm -f $OUT/jaxcache.tgz.[0-9][0-9]  # pieces of an earlier pack in this call
   python - "$@" <<'PY' && split -b 15000000 -d /tmp/jaxcache.tgz $OUT/jaxcache.tgz.
 import os, sys, tarfile
 first = tuple(p + "-" for p in sys.argv[1:])
@@ -37,7 +38,7 @@ states = os.path.join(os.environ["OUT"], "run_state")
 for name in [n for n in os.listdir(states) if n.endswith(".tgz")] if os.path.isdir(states) else []:
     committed = os.path.join("experiments/run_state", name)
     tree += size(os.path.join(states, name)) - (size(committed) if os.path.exists(committed) else 0)
-root, budget = "/tmp/jaxcache", 64 * 2**20 - tree - size(".whl/core") - 2_000_000
+root, budget = os.environ["JAX_COMPILATION_CACHE_DIR"], 64 * 2**20 - tree - size(".whl/core") - 2_000_000
 kept, used = [], 0
 for name in sorted(os.listdir(root), key=lambda n: (not n.startswith(first), -os.path.getmtime(os.path.join(root, n)))):
     n = size(os.path.join(root, name))

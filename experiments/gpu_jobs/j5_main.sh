@@ -17,10 +17,12 @@ mins=$(python -c "print(($limit - 20) / 60)")
 ( snapshot_every 60; snapper=$!  # a call cut off by the device time still returns what it finished
   timeout $limit python -m experiments.main_result run --max-minutes $mins "$@"
   kill $snapper; wait $snapper
-  status=$(python -m experiments.main_result status "$@" 2>/dev/null)
+  status=$(python -m experiments.main_result status "$@")
   grep -c '\[x\]' <<< "$status"
   snapshot force
   # the cache for the next call's first job: the GRPO run's programs or an evaluation's
-  if grep -m1 '^\[ \]' <<< "$status" | grep -q '\] train'; then pack_cache $GRPO_PROGRAMS; else pack_cache $EVAL_PROGRAMS; fi
+  # (`--pretrained-only` calls run evaluations alone)
+  if [[ " $* " != *" --pretrained-only "* ]] && grep -m1 '^\[ \]' <<< "$status" | grep -q '\] train'
+  then pack_cache $GRPO_PROGRAMS; else pack_cache $EVAL_PROGRAMS; fi
   ls -la $OUT
 ) 2>&1 | tee $OUT/main.log | grep -v -i warn | grep -v 'it/s'

@@ -19,7 +19,7 @@ _pack() {  # _pack ARCHIVE FILES...: tar to a private name, stamp it with the ti
 
 snapshot() {
   [ -d experiments/results ] && _pack "$OUT/results.tgz" experiments/results && mkdir -p runs && \
-    cp "$OUT/results.tgz" runs/results-last.tgz
+    cp "$OUT/results.tgz" runs/results-last.tgz.tmp && mv runs/results-last.tgz.tmp runs/results-last.tgz
   local d top name archive files=()
   d=$(ls -td runs/main/*/ 2>/dev/null | head -1)
   [ -n "$d" ] || return 0
@@ -49,28 +49,32 @@ snapshot_every() {
 
 # restore_results: on a warm machine, what its last call packed (runs/results-last.tgz) and the
 # carried tree lacks (the carried files replace the machine's: a tree not updated with the last
-# call's results.tgz first would drop that call's work): the evaluation files missing here, and the
-# jobs-log lines missing here, after the tree's own
+# call's results.tgz first would drop that call's work). Only when the carried jobs log is the
+# start of the machine's (the tree lacks the last call, nothing more): then its missing lines, and
+# the evaluation files missing here or older here, come back; else nothing, with a warning (an
+# edit made on purpose is kept).
 restore_results() {
   [ -e runs/results-last.tgz ] || return 0
   rm -rf /tmp/results-last && mkdir -p /tmp/results-last && tar xzf runs/results-last.tgz -C /tmp/results-last || return 0
   python - <<'PY'
 import os, shutil
 last, log = "/tmp/results-last", "experiments/results/jobs.jsonl"
+read = lambda p: open(p).read().splitlines() if os.path.exists(p) else []
+ours, theirs = read(log), read(os.path.join(last, log))
+if ours != theirs[:len(ours)]:
+    print("restore_results: WARNING the carried jobs log is not the start of this machine's last one; nothing restored")
+    raise SystemExit
 for d, _, files in os.walk(os.path.join(last, "experiments/results")):
     for f in files:
         src = os.path.join(d, f)
         dst = os.path.relpath(src, last)
-        if dst != log and not os.path.exists(dst):
+        if dst != log and (not os.path.exists(dst) or os.path.getmtime(dst) < os.path.getmtime(src)):
             os.makedirs(os.path.dirname(dst), exist_ok=True)
             shutil.copy2(src, dst)
             print("restored from this machine's last call:", dst)
-read = lambda p: open(p).read().splitlines() if os.path.exists(p) else []
-ours, theirs = read(log), read(os.path.join(last, log))
-missing = [l for l in theirs if l and l not in set(ours)]
-if missing:
+if len(theirs) > len(ours):
     with open(log, "a") as fh:
-        fh.write("".join(l + "\n" for l in missing))
-    print(f"restored {len(missing)} jobs-log line(s) from this machine's last call")
+        fh.write("".join(l + "\n" for l in theirs[len(ours):]))
+    print(f"restored {len(theirs) - len(ours)} jobs-log line(s) from this machine's last call")
 PY
 }

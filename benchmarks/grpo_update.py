@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import time
 from types import SimpleNamespace
 
@@ -84,6 +85,18 @@ def bench(cfg, grpo_cfg, update_cfg, params, batches, reps: int) -> dict:
 
 def fmt(x, spec="{:.2f}"):
     return "-" if x is None else spec.format(x)
+
+
+ROW = re.compile(r"^\| full \| (\S+) \| (\d+) \| ([0-9.]+) \|", re.M)
+
+
+def fastest_micro(table: str, precision: str = "tf32", base: int = 16, gain: float = 0.1) -> int:
+    """The micro-batch of this script's printed ``table`` (its ``full`` rows in ``precision``)
+    whose minibatch is fastest, if that beats ``base``'s by at least ``gain``; else ``base``
+    (also when ``base``'s row is missing: nothing to compare with)."""
+    ms = {int(m): float(t) for p, m, t in ROW.findall(table) if p == precision}
+    best = min(ms, key=ms.get, default=base)
+    return best if base in ms and ms[best] <= (1 - gain) * ms[base] else base
 
 
 def main(argv=None):

@@ -214,3 +214,17 @@ def test_collection_mode_table_by_hand():
     assert lines[2] == "| waits for storing | 1000 | 50 | 2.00 | 500.0 |"
     assert lines[3] == "| dispatches ahead | 1000 | 50 | 1.60 | 625.0 |"
     assert lines[-1] == "Dispatching ahead: 1.25x the groups/s of waiting, same run."
+
+
+def test_fastest_micro_picks_a_clear_win_over_the_base_only():
+    from benchmarks.grpo_update import fastest_micro
+    head = "| decoder | precision | micro | ms / minibatch | groups/s |\n|---|---|---|---|---|\n"
+    rows = lambda *r: head + "".join(f"| full | tf32 | {m} | {t} | 1 | 2 | - | - | - | - |\n" for m, t in r)
+    assert fastest_micro(rows((16, 80.0), (32, 60.0), (64, 50.5))) == 64
+    assert fastest_micro(rows((16, 80.0), (32, 73.0), (64, 75.0))) == 16  # 8.75 %: not clearly faster
+    assert fastest_micro(rows((16, 80.0), (32, 72.0))) == 32  # exactly 10 %
+    assert fastest_micro(rows((32, 40.0), (64, 30.0))) == 16  # no base row (cut off): the base
+    assert fastest_micro(rows((16, 80.0), (64, 50.0)).replace("tf32", "bf16")) == 16  # another precision's rows
+    assert fastest_micro(head) == 16
+    top = rows((16, 80.0)) + "| top only | tf32 | 64 | 10.0 | 1 | 2 | - | - | - | - |\n"
+    assert fastest_micro(top) == 16  # the cache probe's rows are another policy

@@ -275,6 +275,18 @@ def test_a_nan_in_a_later_iteration_leaves_the_best_checkpoint_as_it_was(tiny_ru
     assert [line["iteration"] for line in lines] == [0, 1]
 
 
+def test_a_resumed_run_takes_another_micro_batch_and_logs_it(tiny_run, tmp_path):
+    """The finished tiny run (8 groups a micro-batch) extended by a third iteration at 4."""
+    run_dir, _ = tiny_run
+    shutil.copytree(run_dir, tmp_path, dirs_exist_ok=True)
+    cfg = train.replace_nested(train.tiny(), iterations=3, update__micro_groups=4)
+    (record,) = train.train(cfg, tmp_path, resume=True)
+    assert record["iteration"] == 2 and record["micro_groups"] == 4
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [(l["iteration"], l["micro_groups"]) for l in lines] == [(0, 8), (1, 8), (2, 4)]
+    assert json.loads((tmp_path / "run.json").read_text())["train"]["update"]["micro_groups"] == 4
+
+
 def test_update_metrics_keep_the_extremes_of_all_minibatches():
     history = [{"loss": np.array([1.0, 3.0]), "ratio_min": np.array([0.9, 0.7]), "ratio_max": np.array([1.1, 1.3]),
                 "adv_abs_max": np.array([2.0, 1.0]), "finite": np.array([True, True])},

@@ -292,17 +292,15 @@ class Trainer:
             thread.join(timeout)
         return thread is None or not thread.is_alive()
 
-    def _score(self, eval_groups, key) -> float:
-        s = float(self.score(self.state.params, eval_groups, key))
-        if not math.isfinite(s):
-            raise TrainingDiverged("non-finite score of the current parameters")
-        return s
-
-    def _update(self, it: int, keys) -> dict:
+    def _update(self, it: int, keys, overlap: bool = True) -> dict:
         """E epochs of updates; every U minibatches the params are scored on fixed buffer
         observations. The scores restart each iteration (new observations, new scale) with the
         starting params', and the iteration ends on the best by the centred moving average
-        (`CentredBest`) of its own scores."""
+        (`CentredBest`) of its own scores. With ``overlap`` each chunk of U minibatches is
+        gathered from the buffer and dispatched before the last chunk's metrics, score and
+        params are read back (`_dispatch_ahead`), so the host's reading and stacking run while
+        the device updates; ``overlap=False`` waits for each chunk (the benchmark's baseline).
+        Both compute the same."""
         cfg = self.cfg
         eval_groups = self.buffer.get(_spread(len(self.buffer), cfg.eval_groups))
         total = self.buffer.num_minibatches(cfg.grpo.minibatch_groups) * cfg.grpo.epochs
@@ -310,24 +308,32 @@ class Trainer:
         best, t0 = CentredBest(cfg.best_window), time.perf_counter()
         if self.state.behaviour is not None:  # the params that collected this buffer
             self.state = self.state.replace(behaviour=jax.tree.map(jnp.copy, self.state.trainable))
-        start_score = self._score(eval_groups, keys["score"])
+        start_score = _finite_score(self.score(self.state.params, eval_groups, keys["score"]))
         best.add(start_score, jax.device_get(_trainable_tree(self.state)))
         history = []
+
+        def dispatch(chunk):
+            if self._past_deadline():
+                raise DeadlineReached(f"update of iteration {it} stopped (it restarts on resume)")
+            # a shorter last chunk is padded (no steps taken) so that one program runs every chunk
+            padded = chunk + [chunk[-1]] * (cfg.eval_every - len(chunk))
+            self.state, metrics = self.update(self.state, _stack(padded), keys["update"], len(chunk))
+            score = self.score(self.state.params, eval_groups, keys["score"])
+            return len(chunk), metrics, score, _copy_tree(_trainable_tree(self.state))  # the next call donates
+
+        def read(out):
+            n, metrics, score, tree = jax.device_get(out)
+            metrics = jax.tree.map(lambda x: x[:n], metrics)
+            try:
+                check_finite(metrics)
+            except FloatingPointError as e:
+                raise TrainingDiverged(f"iteration {it}: {e}") from e
+            history.append(metrics)
+            best.add(_finite_score(score), tree)
+            bar.update(n)
+
         with tqdm(total=total, desc=f"iter {it} update", leave=False) as bar:
-            for chunk in _chunks(batches, cfg.eval_every):
-                if self._past_deadline():
-                    raise DeadlineReached(f"update of iteration {it} stopped (it restarts on resume)")
-                # a shorter last chunk is padded (no steps taken) so that one program runs every chunk
-                padded = chunk + [chunk[-1]] * (cfg.eval_every - len(chunk))
-                self.state, metrics = self.update(self.state, _stack(padded), keys["update"], len(chunk))
-                metrics = jax.tree.map(lambda x: x[:len(chunk)], jax.device_get(metrics))
-                try:
-                    check_finite(metrics)
-                except FloatingPointError as e:
-                    raise TrainingDiverged(f"iteration {it}: {e}") from e
-                history.append(metrics)
-                best.add(self._score(eval_groups, keys["score"]), jax.device_get(_trainable_tree(self.state)))
-                bar.update(len(chunk))
+            _dispatch_ahead(dispatch, read, _chunks(batches, cfg.eval_every), overlap)
         self.best_tree = best.finish()
         return update_metrics(history) | {
             "start_score": start_score, "scores": best.scores[1:], "best_score": best.best,
@@ -437,6 +443,33 @@ def _chunks(iterator, n: int):
 
 def _stack(groups: list[dict]) -> dict:
     return jax.tree.map(lambda *xs: np.stack(xs), *groups)
+
+
+def _finite_score(score) -> float:
+    s = float(score)
+    if not math.isfinite(s):
+        raise TrainingDiverged("non-finite score of the current parameters")
+    return s
+
+
+_copy_tree = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))  # one dispatch for the whole tree
+
+
+def _dispatch_ahead(dispatch, read, items, overlap: bool = True) -> None:
+    """``read(dispatch(item))`` for each item in order. With ``overlap`` item i + 1 is taken
+    from ``items`` (a generator doing host work) and dispatched before item i's results are
+    read, so the device runs item i meanwhile; else each is read before the next is taken."""
+    pending = None
+    for item in items:
+        out = dispatch(item)
+        if pending is not None:
+            read(pending)
+        pending = out
+        if not overlap:
+            read(pending)
+            pending = None
+    if pending is not None:
+        read(pending)
 
 
 def _base_policy(source: str) -> tuple[PolicyConfig, dict]:

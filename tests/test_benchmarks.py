@@ -104,6 +104,15 @@ def test_grpo_update_benchmark_runs_its_quick_configuration(capsys):
     assert row.endswith("| 0.0e+00 | 0.000 |")  # first ratio exactly 1: kl0 0, nothing clipped
 
 
+def test_update_phase_benchmark_times_both_modes_on_the_same_buffer(capsys):
+    from benchmarks import update_phase
+    update_phase.main(["--preset", "tiny", "--groups", "20", "--repeats", "1"])
+    out = capsys.readouterr().out
+    rows = [l for l in out.splitlines() if l.startswith(("| waits", "| dispatches"))]
+    assert len(rows) == 2 and all(r.split(" | ")[1:3] == ["20", "4"] for r in rows)  # 2 minibatches x 2 epochs
+    assert "x the groups/s of waiting, same run." in out
+
+
 def test_env_step_benchmark_reports_medians_over_windows():
     from benchmarks import env_step
     r = env_step.bench("cluttered-easy", 1, 1, windows=2)

@@ -49,7 +49,7 @@ CASES = [(s.name, mod, argv) for s in sorted(JOBS.glob("*.sh")) for mod, argv in
 def test_the_scripts_hold_commands_to_check():
     names = {name for name, _, _ in CASES}
     assert {"j5_main.sh", "j17_collect_tick.sh", "j20_collection_envs.sh", "j21_update_micro.sh",
-            "j22_reduce_attention.sh"} <= names
+            "j22_reduce_attention.sh", "j24_update_phase.sh"} <= names
     assert ("j22_reduce_attention.sh", "benchmarks.collect_tick",
             ["--preset", "paper", "--policy", "pretrained:navdp_small", "--precision", "tf32-reduce"]) in CASES
 

@@ -385,3 +385,47 @@ def test_stored_log_probs_need_the_collection_and_update_to_compute_alike(collec
     cfg = dataclasses.replace(base, grpo=recomputed, collect=dataclasses.replace(base.collect, precision=collect_p),
                               update=dataclasses.replace(base.update, precision=update_p))
     assert cfg.collect.precision == collect_p
+
+
+def test_dispatch_ahead_takes_the_next_item_before_reading_the_last():
+    events = []
+
+    def items():
+        for i in range(3):
+            events.append(f"take {i}")
+            yield i
+
+    def dispatch(i):
+        events.append(f"dispatch {i}")
+        return i
+
+    train._dispatch_ahead(dispatch, lambda i: events.append(f"read {i}"), items(), overlap=True)
+    assert events == ["take 0", "dispatch 0", "take 1", "dispatch 1", "read 0", "take 2", "dispatch 2", "read 1",
+                      "read 2"]
+    events.clear()
+    train._dispatch_ahead(dispatch, lambda i: events.append(f"read {i}"), items(), overlap=False)
+    assert events == ["take 0", "dispatch 0", "read 0", "take 1", "dispatch 1", "read 1", "take 2", "dispatch 2",
+                      "read 2"]
+
+
+def test_the_update_phase_computes_the_same_dispatching_ahead_or_waiting(tmp_path):
+    """40 groups: 3 minibatches an epoch, 2 epochs, scored every 2 (the last chunk padded)."""
+    from benchmarks.update_phase import fill, synthetic_groups
+    cfg = train.tiny()
+    pcfg, params, source = train.initial_policy(cfg, None)
+    trainer = train.Trainer(cfg, tmp_path, params, pcfg, source, compile_ahead=False)
+    try:
+        fill(trainer, synthetic_groups(trainer, 40))
+        start, keys = jax.device_get(train._trainable_tree(trainer.state)), train._keys(cfg.seed, 0)
+        out = {}
+        for overlap in (True, False):
+            trainer._set_state(start)
+            out[overlap] = trainer._update(0, keys, overlap=overlap), trainer.best_tree
+    finally:
+        trainer.close()
+    (ahead, tree_ahead), (waits, tree_waits) = out[True], out[False]
+    assert ahead["minibatches"] == 6 and len(ahead["scores"]) == 3
+    for k in ("scores", "best_at", "start_score", "loss", "approx_kl", "ratio_max"):
+        assert ahead[k] == waits[k], k
+    assert jax.tree.all(jax.tree.map(np.array_equal, tree_ahead, tree_waits))
+    assert ahead["scores"] != [ahead["start_score"]] * 3  # the params moved between scores

@@ -39,7 +39,8 @@ def parse(argv=None):
                     "alone, skipping the GRPO runs and their evaluations")
     ap.add_argument("--final-call", action="store_true", help="run: no later call on this machine resumes "
                     "what this one leaves: a GRPO iteration starts only if it would end in time, and the time left "
-                    "after the run stops goes to the pretrained evaluations")
+                    "after the run stops goes to the pretrained evaluations; an evaluation starts if its fastest saved part "
+                    "would end in time")
     ap.add_argument("--eval-precision", choices=sorted(sampler.PRECISIONS), help="the evaluations' sampler precision (default: the protocol's); parts "
                     "record it, so parts made with another are run again, never mixed")
     ap.add_argument("--micro-groups", type=_positive, help="run: groups per gradient-accumulation step of the GRPO "

@@ -243,3 +243,23 @@ def test_an_evaluation_is_expected_to_last_as_its_split_did_last():
     log.append({"kind": "eval", "family": "home", "split": "home-seen", "seconds": 95.0, "done": False,
                 "slowest_part": 60.0})
     assert main_result.eval_estimate(log, job) == pytest.approx(66.0)
+
+
+def test_a_final_call_starts_an_evaluation_its_fastest_saved_part_fits(tmp_path, monkeypatch):
+    """The log's slowest part (a compiling one) would overrun; the fastest saved part would not."""
+    started = []
+    monkeypatch.setattr(main_result, "run_job", lambda p, job, *a, **kw: started.append(str(job)))
+    results = tmp_path / "results"
+    parts = results / "pretrained" / "cluttered-easy" / "a" / "seed99" / "parts"
+    parts.mkdir(parents=True)
+    for i, s in enumerate((500.0, 200.0)):
+        (parts / f"seed99-envs{i}-{i + 1}.json").write_text(json.dumps({"seconds": s}))
+    (results / "jobs.jsonl").write_text(json.dumps({"job": "x", "kind": "eval", "family": "cluttered-easy", "split": "a",
+                                                    "seconds": 600.0, "done": False, "slowest_part": 500.0}) + "\n")
+    job = main_result.Job("eval", "cluttered-easy", 7, "pretrained", "a")
+    assert main_result.fastest_part(results, job) == pytest.approx(220.0)
+    main_result.run_pending(TINY, results, tmp_path / "runs", deadline=time.monotonic() + 300)
+    assert started == []  # an ordinary call goes by the slowest part: 550 s
+    main_result.run_pending(TINY, results, tmp_path / "runs", deadline=time.monotonic() + 300, final_call=True)
+    assert started[0] == str(job)  # the first job of the tiny protocol, started with 220 s needed
+    assert main_result.fastest_part(tmp_path / "none", job) == 0.0

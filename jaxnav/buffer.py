@@ -199,39 +199,47 @@ class GroupBuffer:
             self._maps[name] = np.load(self.directory / name, mmap_mode="r")
         return self._maps[name]
 
-    def get(self, indices) -> dict:
+    def _names(self, keys) -> tuple[str, ...]:
+        """The stored fields of the top-level group keys ``keys`` (None: all)."""
+        names = self._dtype.names
+        return names if keys is None else tuple(n for n in names if n.split(_SEP, 1)[0] in keys)
+
+    def get(self, indices, keys=None) -> dict:
         """Groups at `indices` (into 0..len-1, oldest first), stacked: a nested dict of
-        arrays with a leading axis len(indices)."""
+        arrays with a leading axis len(indices); only the group keys ``keys`` (None: all)."""
         src_all, row_all = self._live_index()
         indices = np.asarray(indices, np.int64)
         if indices.size and (indices.min() < 0 or indices.max() >= src_all.size):
             raise IndexError(f"indices out of range for {src_all.size} groups")
         src, rows = src_all[indices], row_all[indices]
-        out = np.empty(indices.size, self._dtype)
+        dtype = self._dtype
+        flat = {n: np.empty((indices.size, *dtype[n].shape), dtype[n].base) for n in self._names(keys)}
         for s in np.unique(src):
             sel = src == s
-            out[sel] = self._records(int(s))[rows[sel]]
-        flat = {k: np.ascontiguousarray(out[k]) for k in self._dtype.names}
+            records = self._records(int(s))[rows[sel]] if keys is None else self._records(int(s))
+            for n, out in flat.items():
+                out[sel] = records[n] if keys is None else records[n][rows[sel]]
         return traverse_util.unflatten_dict(flat, sep=_SEP)
 
-    def layout(self, *lead: int) -> dict | None:
+    def layout(self, *lead: int, keys=None) -> dict | None:
         """What `get` returns, as `jax.ShapeDtypeStruct`s with the leading axes ``lead`` instead of
         the groups'; None until the first group is added (its keys and shapes set the layout)."""
         dtype = self._dtype
         if dtype is None:
             return None
-        flat = {k: jax.ShapeDtypeStruct((*lead, *dtype[k].shape), dtype[k].base) for k in dtype.names}
+        flat = {k: jax.ShapeDtypeStruct((*lead, *dtype[k].shape), dtype[k].base) for k in self._names(keys)}
         return traverse_util.unflatten_dict(flat, sep=_SEP)
 
     def num_minibatches(self, batch_groups: int) -> int:
         return -(-len(self) // batch_groups)
 
-    def sample_minibatches(self, rng, batch_groups: int, epochs: int = 1) -> Iterator[dict]:
+    def sample_minibatches(self, rng, batch_groups: int, epochs: int = 1, keys=None) -> Iterator[dict]:
         """Shuffled minibatches of `batch_groups` groups, `num_minibatches` per epoch.
 
         Each epoch visits every group once in a fresh permutation; the last minibatch is
         filled up by wrapping around that permutation, so all have the same shape.
         rng: int seed, numpy Generator or jax key (deterministic given a seed or key).
+        keys: the group keys to read (None: all).
         """
         n = len(self)
         if n == 0:
@@ -241,7 +249,7 @@ class GroupBuffer:
         for _ in range(epochs):
             perm = np.resize(gen.permutation(n), nb * batch_groups)
             for b in range(nb):
-                yield self.get(perm[b * batch_groups : (b + 1) * batch_groups])
+                yield self.get(perm[b * batch_groups : (b + 1) * batch_groups], keys)
 
     # -- resuming -----------------------------------------------------------------------
 

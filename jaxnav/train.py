@@ -44,7 +44,8 @@ from jaxnav.fileio import atomic_write_json, directory_lock
 from jaxnav.grpo import GRPOConfig
 from jaxnav.runlog import (CentredBest, Checkpoints, DeadlineReached, MetricsLog, plain_record, plot_metrics,
                            policy_digest)
-from jaxnav.update import UpdateConfig, check_finite, create_train_state, data_mesh, make_update, replicate
+from jaxnav.update import (BATCH_KEYS, UpdateConfig, check_finite, create_train_state, data_mesh, make_update,
+                           replicate)
 
 SNAPSHOT_S = 60.0  # seconds between snapshots of a collection in progress; no iteration starts closer to a deadline
 _EXTREMES = {"ratio_min": np.min, "ratio_max": np.max, "adv_abs_max": np.max}
@@ -120,6 +121,9 @@ class TrainingDiverged(RuntimeError):
 def _keys(seed: int, iteration: int) -> dict:
     names = ("collect", "update", "score")
     return dict(zip(names, jax.random.split(jax.random.fold_in(jax.random.key(seed), iteration), len(names))))
+
+
+SCORE_KEYS = ("memory", "goal_embed", "rewards", "target", "occ", "infl")  # the group keys a score reads
 
 
 @functools.lru_cache(maxsize=8)
@@ -273,14 +277,15 @@ class Trainer:
 
     def _compile_update(self) -> None:
         cfg, me = self.cfg, threading.current_thread()
-        while (batches := self.buffer.layout(cfg.eval_every, cfg.grpo.minibatch_groups)) is None:
+        while (batches := self.buffer.layout(cfg.eval_every, cfg.grpo.minibatch_groups, keys=BATCH_KEYS)) is None:
             if self.compiling is not me:  # handed off (`_await_compiling`) before the buffer had a group
                 return
             time.sleep(0.2)
         t0 = time.perf_counter()
         try:
             self.update.lower(self.state, batches, jax.random.key(0), cfg.eval_every).compile()
-            self.score.lower(self.state.params, self.buffer.layout(cfg.eval_groups), jax.random.key(0)).compile()
+            self.score.lower(self.state.params, self.buffer.layout(cfg.eval_groups, keys=SCORE_KEYS),
+                             jax.random.key(0)).compile()
             self.compile_s = time.perf_counter() - t0
         except Exception as e:  # costs nothing but the try: the update compiles when it runs, as before
             tqdm.write(f"compiling the update while collecting failed ({type(e).__name__}: {e})")
@@ -302,9 +307,10 @@ class Trainer:
         the device updates; ``overlap=False`` waits for each chunk (the benchmark's baseline).
         Both compute the same."""
         cfg = self.cfg
-        eval_groups = self.buffer.get(_spread(len(self.buffer), cfg.eval_groups))
+        eval_groups = self.buffer.get(_spread(len(self.buffer), cfg.eval_groups), SCORE_KEYS)
         total = self.buffer.num_minibatches(cfg.grpo.minibatch_groups) * cfg.grpo.epochs
-        batches = self.buffer.sample_minibatches(keys["update"], cfg.grpo.minibatch_groups, cfg.grpo.epochs)
+        batches = self.buffer.sample_minibatches(keys["update"], cfg.grpo.minibatch_groups, cfg.grpo.epochs,
+                                                 BATCH_KEYS)  # only what the update reads
         best, t0 = CentredBest(cfg.best_window), time.perf_counter()
         if self.state.behaviour is not None:  # the params that collected this buffer
             self.state = self.state.replace(behaviour=jax.tree.map(jnp.copy, self.state.trainable))

@@ -205,3 +205,17 @@ def test_minibatch_coverage(tmp_path):
                               np.concatenate([b["seq"] for b in batches[3:]]))
     seeds = [b["seq"] for b in buf.sample_minibatches(1, 4)]
     assert len(seeds) == 3
+
+
+def test_a_read_of_some_keys_equals_those_keys_of_a_whole_read(tmp_path):
+    buf = GroupBuffer(tmp_path, capacity_episodes=10, shard_groups=4)
+    fill(buf, [0] * 6 + [1] * 5)  # shards on disk and the write cache
+    idx = [9, 0, 5, 10, 3]
+    whole, some = buf.get(idx), buf.get(idx, keys=("chain", "seq"))
+    assert set(some) == {"chain", "seq"}
+    np.testing.assert_array_equal(some["chain"]["x"], whole["chain"]["x"])
+    np.testing.assert_array_equal(some["seq"], [9, 0, 5, 10, 3])
+    assert set(buf.layout(2, keys=("memory",))) == {"memory"} and buf.layout(2, keys=("memory",))["memory"].shape == (2, 8, 16)
+    batches = list(buf.sample_minibatches(0, 4, keys=("seq",)))
+    assert [set(b) for b in batches] == [{"seq"}] * 3
+    assert sorted(np.concatenate([b["seq"] for b in batches])[:11]) == list(range(11))

@@ -6,6 +6,8 @@ and storing it (memory tokens, goal embedding, chain, rewards, occupancy grids) 
 disk-backed buffer; run E epochs of jitted GRPO updates, every U minibatches scoring the
 params on a fixed set of buffer observations (fresh samples, no env steps) and keeping the
 best by the score smoothed over a centred window; start the next iteration from the best.
+Each chunk of U minibatches is read from the buffer and dispatched while the device still
+runs the last one (`_dispatch_ahead`).
 
 The run directory holds ``metrics.jsonl`` (one record per iteration), TensorBoard logs,
 ``metrics.png``, orbax checkpoints of the trainable state after each iteration

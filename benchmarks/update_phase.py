@@ -8,8 +8,10 @@ Builds the preset's trainer (its policy, update, scorer and disk-backed buffer) 
 with ``--groups`` groups: chains the policy samples in float32 for random conditioning tokens
 (`benchmarks.grpo_update.make_batches`), random rewards, occupancy grids and targets (what the
 update and the score cost does not depend on the values). One phase compiles; then ``--repeats``
-phases per mode, alternating, each from the same starting state. Both modes compute the same
-(the script checks their scores). Reported: ms per minibatch (the phase's time over its
+phases per mode, alternating (each mode first in turn), each from the same starting state. Both
+modes compute the same (the script checks their scores). The baseline is today's phase waiting
+for each chunk, not the code before dispatching ahead (which also read every field of the
+buffer): the ratio is what dispatching ahead alone gives. Reported: ms per minibatch (the phase's time over its
 minibatches, scoring and reading the buffer included, as the training log's ``update_time_s``)
 and groups/s per epoch (buffer groups x epochs / phase time), medians over the repeats.
 """
@@ -55,14 +57,15 @@ def time_modes(trainer: train.Trainer, repeats: int) -> dict[str, list[dict]]:
     keys = train._keys(trainer.cfg.seed, 0)
     runs = {mode: [] for mode in MODES}
     for i in range(repeats + 1):
-        for mode, overlap in MODES.items():
+        order = list(MODES.items()) if i % 2 else list(MODES.items())[::-1]  # each mode first in turn
+        for mode, overlap in order:
             trainer._set_state(start)
             record = trainer._update(0, keys, overlap=overlap)
             if i:  # the first round compiles
                 runs[mode].append(record)
-    a, b = (runs[m][0]["scores"] for m in MODES)
-    if not np.allclose(a, b, rtol=1e-5, atol=1e-5):
-        raise AssertionError(f"the two modes scored differently: {a} vs {b}")
+    for a, b in zip(*(runs[m] for m in MODES)):
+        if not np.allclose(a["scores"], b["scores"], rtol=1e-5, atol=1e-5):
+            raise AssertionError(f"the two modes scored differently: {a['scores']} vs {b['scores']}")
     return runs
 
 

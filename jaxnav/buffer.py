@@ -200,9 +200,16 @@ class GroupBuffer:
         return self._maps[name]
 
     def _names(self, keys) -> tuple[str, ...]:
-        """The stored fields of the top-level group keys ``keys`` (None: all)."""
+        """The stored fields of the top-level group keys ``keys`` (a sequence; None: all)."""
         names = self._dtype.names
-        return names if keys is None else tuple(n for n in names if n.split(_SEP, 1)[0] in keys)
+        if keys is None:
+            return names
+        if isinstance(keys, str):
+            raise TypeError(f"keys must be a sequence of group keys, got the string {keys!r}")
+        held = {n.split(_SEP, 1)[0] for n in names}
+        if unknown := set(keys) - held:
+            raise KeyError(f"no group key {sorted(unknown)} in the buffer; it holds {sorted(held)}")
+        return tuple(n for n in names if n.split(_SEP, 1)[0] in keys)
 
     def get(self, indices, keys=None) -> dict:
         """Groups at `indices` (into 0..len-1, oldest first), stacked: a nested dict of
@@ -222,8 +229,9 @@ class GroupBuffer:
         return traverse_util.unflatten_dict(flat, sep=_SEP)
 
     def layout(self, *lead: int, keys=None) -> dict | None:
-        """What `get` returns, as `jax.ShapeDtypeStruct`s with the leading axes ``lead`` instead of
-        the groups'; None until the first group is added (its keys and shapes set the layout)."""
+        """What `get` returns (for the same ``keys``), as `jax.ShapeDtypeStruct`s with the leading axes
+        ``lead`` instead of the groups'; None until the first group is added (its keys and shapes set
+        the layout)."""
         dtype = self._dtype
         if dtype is None:
             return None

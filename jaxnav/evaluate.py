@@ -291,9 +291,11 @@ def part_path(out_dir, seed: int, envs: range) -> Path:
     return Path(out_dir) / "parts" / f"seed{seed}-envs{envs.start}-{envs.stop}.json"
 
 
-def part_seconds(out_dir) -> list[float]:
-    """Seconds each saved part of the evaluation in ``out_dir`` took."""
-    return [json.loads(f.read_text())["seconds"] for f in sorted(Path(out_dir).glob("parts/*.json"))]
+def part_seconds(out_dir, device: str | None = None) -> list[float]:
+    """Seconds each saved part of the evaluation in ``out_dir`` took (only those run on ``device``,
+    a device kind, if given)."""
+    parts = [json.loads(f.read_text()) for f in sorted(Path(out_dir).glob("parts/*.json"))]
+    return [p["seconds"] for p in parts if device is None or p.get("device") == device]
 
 
 def _saved_part(path: Path, made_by: dict) -> dict | None:

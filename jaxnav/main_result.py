@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import jax
 import numpy as np
 from scipy import stats
 
@@ -199,11 +200,12 @@ def eval_estimate(log: list[dict], job: Job) -> float:
     return 1.1 * latest[0].get("slowest_part", latest[0]["seconds"]) if latest else 0.0
 
 
-def fastest_part(results: Path, job: Job) -> float:
-    """1.1 x the fastest saved part of the evaluations of ``job``'s family and split (else of any
-    split): what a part takes once its programs are compiled or cached; 0 with none saved."""
+def fastest_part(results: Path, job: Job, device: str | None = None) -> float:
+    """1.1 x the fastest saved part (run on ``device``, a device kind, if given) of the evaluations of
+    ``job``'s family and split, else of any: what a part takes once its programs are compiled or
+    cached (an optimistic guess for a call's first part, which may compile); 0 with none saved."""
     for pattern in (f"*/{job.family}/{job.split}/seed*", "*/*/*/seed*"):
-        parts = [s for d in sorted(Path(results).glob(pattern)) for s in evaluate.part_seconds(d)]
+        parts = [s for d in sorted(Path(results).glob(pattern)) for s in evaluate.part_seconds(d, device)]
         if parts:
             return 1.1 * min(parts)
     return 0.0
@@ -239,8 +241,9 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None,
     `train.Trainer.run`) and ends the call when it does (its evaluations need it). ``final_call``
     (no later call on this machine resumes what it leaves): a GRPO iteration starts only if it
     would end in time, and once the run stops short the rest of the call goes to the pretrained
-    evaluations, which need no run; an evaluation starts there if its fastest saved part
-    (`fastest_part`) would end in time, as no later call on the machine would use the time. ``results`` is locked meanwhile, so a second call there is
+    evaluations, which need no run; and every evaluation starts if its fastest saved part on this
+    card kind (`fastest_part`) would end in time, as no later call on the machine would use the
+    time (a part runs to its end: the call's own timeout, e.g. `j5_main.sh`'s, is what cuts one off). ``results`` is locked meanwhile, so a second call there is
     refused (`DirectoryBusy`)."""
     with directory_lock(results, "main-result run"):
         return _run_pending(p, Path(results), Path(runs), deadline, max_jobs, pretrained_only, final_call)
@@ -256,8 +259,9 @@ def _run_pending(p: Protocol, results: Path, runs: Path, deadline: float | None,
         if max_jobs is not None and len(completed) >= max_jobs:
             break
         need = 0.0
-        if job.kind == "eval":  # a final call's leftover has no later use: a part cut off costs only it
-            need = fastest_part(results, job) if final_call else eval_estimate(_json_lines(log), job)
+        if job.kind == "eval":  # a final call's leftover has no later use: a part the call's timeout cuts off costs only its time
+            need = (fastest_part(results, job, jax.devices()[0].device_kind) if final_call
+                    else eval_estimate(_json_lines(log), job))
         if deadline is not None and time.monotonic() + need > deadline:
             print(f"-- stopping before: {job} (too little time left)", flush=True)
             break

@@ -288,6 +288,7 @@ class Trainer:
             self.update.lower(self.state, batches, jax.random.key(0), cfg.eval_every).compile()
             self.score.lower(self.state.params, self.buffer.layout(cfg.eval_groups, keys=SCORE_KEYS),
                              jax.random.key(0)).compile()
+            _copy_tree.lower(_trainable_tree(self.state)).compile()
             self.compile_s = time.perf_counter() - t0
         except Exception as e:  # costs nothing but the try: the update compiles when it runs, as before
             tqdm.write(f"compiling the update while collecting failed ({type(e).__name__}: {e})")

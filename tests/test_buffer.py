@@ -219,3 +219,12 @@ def test_a_read_of_some_keys_equals_those_keys_of_a_whole_read(tmp_path):
     batches = list(buf.sample_minibatches(0, 4, keys=("seq",)))
     assert [set(b) for b in batches] == [{"seq"}] * 3
     assert sorted(np.concatenate([b["seq"] for b in batches])[:11]) == list(range(11))
+
+
+def test_a_read_of_keys_the_buffer_lacks_or_of_a_bare_string_is_refused(tmp_path):
+    buf = GroupBuffer(tmp_path, capacity_episodes=10, shard_groups=4)
+    fill(buf, [0] * 3)
+    with pytest.raises(KeyError, match="no group key \\['rewardz'\\]"):
+        buf.get([0], keys=("rewardz",))
+    with pytest.raises(TypeError, match="sequence of group keys"):
+        buf.layout(1, keys="rewards")

@@ -3,6 +3,7 @@ import json
 import shutil
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -252,12 +253,14 @@ def test_a_final_call_starts_an_evaluation_its_fastest_saved_part_fits(tmp_path,
     results = tmp_path / "results"
     parts = results / "pretrained" / "cluttered-easy" / "a" / "seed99" / "parts"
     parts.mkdir(parents=True)
-    for i, s in enumerate((500.0, 200.0)):
-        (parts / f"seed99-envs{i}-{i + 1}.json").write_text(json.dumps({"seconds": s}))
+    card = jax.devices()[0].device_kind
+    for i, (s, device) in enumerate(((500.0, card), (200.0, card), (10.0, "another card"))):
+        (parts / f"seed99-envs{i}-{i + 1}.json").write_text(json.dumps({"seconds": s, "device": device}))
     (results / "jobs.jsonl").write_text(json.dumps({"job": "x", "kind": "eval", "family": "cluttered-easy", "split": "a",
                                                     "seconds": 600.0, "done": False, "slowest_part": 500.0}) + "\n")
     job = main_result.Job("eval", "cluttered-easy", 7, "pretrained", "a")
-    assert main_result.fastest_part(results, job) == pytest.approx(220.0)
+    assert main_result.fastest_part(results, job, card) == pytest.approx(220.0)
+    assert main_result.fastest_part(results, job) == pytest.approx(11.0)  # any card
     main_result.run_pending(TINY, results, tmp_path / "runs", deadline=time.monotonic() + 300)
     assert started == []  # an ordinary call goes by the slowest part: 550 s
     main_result.run_pending(TINY, results, tmp_path / "runs", deadline=time.monotonic() + 300, final_call=True)

@@ -153,10 +153,12 @@ def done(p: Protocol, job: Job, results: Path, runs: Path) -> bool:
 
 
 def _train(p: Protocol, job: Job, rdir: Path, results: Path, deadline: float | None, whole_iterations: bool) -> None:
-    """Runs or resumes the GRPO run; a divergence is recorded (the protocol goes on) instead of raised."""
+    """Runs or resumes the GRPO run; a divergence is recorded (the protocol goes on) instead of raised.
+    With ``whole_iterations``, an iteration of a run that logged none is taken to need `iteration_estimate`."""
+    guess = iteration_estimate(p, _json_lines(results / "jobs.jsonl")) if whole_iterations else 0.0
     try:
         train.train(p.train_config(job.family, job.seed), rdir, policy=p.policy, resume=True, deadline=deadline,
-                    whole_iterations=whole_iterations)
+                    whole_iterations=whole_iterations, unlogged_iteration_s=guess)
     except train.TrainingDiverged as e:
         iterations = [r["iteration"] for r in _json_lines(rdir / "metrics.jsonl") if "iteration" in r]
         ckpt = Checkpoints(rdir, create=False)
@@ -200,6 +202,19 @@ def eval_estimate(log: list[dict], job: Job) -> float:
     return 1.1 * latest[0].get("slowest_part", latest[0]["seconds"]) if latest else 0.0
 
 
+def iteration_estimate(p: Protocol, log: list[dict]) -> float:
+    """Seconds a GRPO iteration is taken to need before its run has logged one: 1.1 x the mean,
+    over the finished runs in the jobs log, of their calls' seconds summed per iteration (their
+    compiles and the work a deadline cut off included); 0 with none finished."""
+    spent, finished = {}, {}
+    for r in log:
+        if r["kind"] == "train":
+            spent[r["job"]] = spent.get(r["job"], 0.0) + r["seconds"]
+            if r["done"]:
+                finished[r["job"]] = p.train_config(r["family"], r["seed"]).iterations
+    return 1.1 * float(np.mean([spent[j] / n for j, n in finished.items()])) if finished else 0.0
+
+
 def fastest_part(results: Path, job: Job, device: str | None = None) -> float:
     """1.1 x the fastest saved part (run on ``device``, a device kind, if given) of the evaluations of
     ``job``'s family and split, else of any: what a part takes once its programs are compiled or
@@ -240,7 +255,7 @@ def run_pending(p: Protocol, results, runs, deadline: float | None = None,
     (`eval_estimate`, from ``results/jobs.jsonl``) would end in time; a GRPO run stops at the deadline (mid-iteration:
     `train.Trainer.run`) and ends the call when it does (its evaluations need it). ``final_call``
     (no later call on this machine resumes what it leaves): a GRPO iteration starts only if it
-    would end in time, and once the run stops short the rest of the call goes to the pretrained
+    would end in time (by its run's log, else `iteration_estimate`), and once the run stops short the rest of the call goes to the pretrained
     evaluations, which need no run; and every evaluation starts if its fastest saved part on this
     card kind (`fastest_part`) would end in time, as no later call on the machine would use the
     time (a part runs to its end: the call's own timeout, e.g. `j5_main.sh`'s, is what cuts one off). ``results`` is locked meanwhile, so a second call there is

@@ -378,20 +378,24 @@ class Trainer:
         plot_metrics(self.log.read(), PLOT_KEYS, self.run_dir / "metrics.png")
         return record
 
-    def _iteration_estimate(self) -> float:
+    def _iteration_estimate(self, unlogged_s: float = 0.0) -> float:
         """Seconds the next iteration (or only its update, when it is collected) is expected to
         take (`logged_seconds`); a whole iteration's programs count as compiled once both a
-        collection and an update ran in this process."""
+        collection and an update ran in this process. ``unlogged_s`` when this run logged none."""
         if self.pending is not None and self.pending["stats"] is not None:
-            return logged_seconds(self.log.read(), "update_time_s", self.updated_here, compile_key="update_compile_s")
-        return logged_seconds(self.log.read(), "iteration_s", self.updated_here and self.collected_here)
+            logged = logged_seconds(self.log.read(), "update_time_s", self.updated_here, compile_key="update_compile_s")
+        else:
+            logged = logged_seconds(self.log.read(), "iteration_s", self.updated_here and self.collected_here)
+        return logged or unlogged_s
 
-    def run(self, deadline: float | None = None, whole_iterations: bool = False) -> list[dict]:
+    def run(self, deadline: float | None = None, whole_iterations: bool = False,
+            unlogged_iteration_s: float = 0.0) -> list[dict]:
         """The remaining iterations. With ``deadline`` (``time.monotonic()`` seconds) an iteration
         running at the deadline stops there (its collection snapshotted, or its update left whole
         for the resume); none starts afresh within ``SNAPSHOT_S`` of it. With ``whole_iterations``
         (nothing left on this machine will be resumed) none starts, or goes on from a snapshot,
-        unless it would end in time (`_iteration_estimate`)."""
+        unless it would end in time (`_iteration_estimate`; ``unlogged_iteration_s`` is what one is
+        taken to need while this run has logged none, e.g. other runs' mean)."""
         self.deadline = deadline
         out = []
         for it in tqdm(range(self.start, self.cfg.iterations), desc="GRPO iterations",
@@ -399,7 +403,8 @@ class Trainer:
             if self.pending is None and deadline is not None and time.monotonic() + SNAPSHOT_S > deadline:
                 tqdm.write(f"stopping before iteration {it}: too little time left (resume continues)")
                 return out
-            need = self._iteration_estimate() if whole_iterations and deadline is not None else 0.0
+            need = (self._iteration_estimate(unlogged_iteration_s)
+                    if whole_iterations and deadline is not None else 0.0)
             if need and time.monotonic() + need > deadline:
                 tqdm.write(f"stopping before iteration {it}: it would not end in time (about {need:.0f} s)")
                 return out
@@ -540,9 +545,10 @@ def trainable_count(cfg: TrainConfig) -> int:
 
 
 def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = False,
-          deadline: float | None = None, whole_iterations: bool = False, compile_ahead: bool = True) -> list[dict]:
+          deadline: float | None = None, whole_iterations: bool = False, compile_ahead: bool = True,
+          unlogged_iteration_s: float = 0.0) -> list[dict]:
     """Run (or resume) GRPO fine-tuning; returns the metrics records of the iterations run
-    (with ``deadline`` and ``whole_iterations``, see `Trainer.run`; ``compile_ahead=False``: the
+    (with ``deadline``, ``whole_iterations`` and ``unlogged_iteration_s``, see `Trainer.run`; ``compile_ahead=False``: the
     update compiles when it first runs, not during the first collection). A resumed run starts from its own policy unless
     ``policy`` is given, which must hold the same parameters (`check_resumable`). The run
     directory is locked meanwhile: a second trainer there is refused (`DirectoryBusy`)."""
@@ -551,7 +557,7 @@ def train(cfg: TrainConfig, run_dir, policy: str | None = None, resume: bool = F
         try:
             if resume and not trainer.resume():
                 tqdm.write(f"nothing to resume in {run_dir}: starting fresh")
-            return trainer.run(deadline, whole_iterations)
+            return trainer.run(deadline, whole_iterations, unlogged_iteration_s)
         finally:
             trainer.close()
 

@@ -193,6 +193,33 @@ def test_a_final_call_spends_what_a_stopped_run_leaves_on_the_pretrained_evaluat
     assert not any(results.glob("grpo-ft5/**/summary.json"))
 
 
+def test_the_first_iteration_estimate_is_the_finished_runs_mean_per_iteration():
+    two = main_result.Protocol(**{**TINY.__dict__, "train_overrides": {"iterations": 2}})
+    run = {"kind": "train", "family": "cluttered-easy", "policy": "pretrained", "split": ""}
+    log = [{**run, "job": "a", "seed": 7, "seconds": 100.0, "done": False},
+           {**run, "job": "a", "seed": 7, "seconds": 300.0, "done": True},  # 200 s an iteration
+           {**run, "job": "b", "seed": 8, "seconds": 800.0, "done": True},  # 400 s an iteration
+           {**run, "job": "c", "seed": 9, "seconds": 5000.0, "done": False},  # unfinished: left out
+           {"job": "d", "kind": "eval", "seconds": 9000.0, "done": True}]
+    assert main_result.iteration_estimate(two, log) == pytest.approx(1.1 * 300.0)
+    assert main_result.iteration_estimate(two, log[:1] + log[3:]) == 0.0
+
+
+def test_a_final_call_gives_a_run_the_finished_runs_estimate(tmp_path, monkeypatch):
+    kws = []
+    monkeypatch.setattr(train, "train", lambda cfg, run_dir, **kw: kws.append(kw))
+    results = tmp_path / "results"
+    for split in ("a", "b"):  # the pretrained evaluations are done
+        main_result.run_job(TINY, main_result.Job("eval", "cluttered-easy", 7, "pretrained", split), results,
+                            tmp_path / "runs")
+    (results / "jobs.jsonl").write_text(json.dumps(
+        {"job": "x", "kind": "train", "family": "cluttered-easy", "seed": 8, "seconds": 50.0, "done": True}) + "\n")
+    main_result.run_pending(TINY, results, tmp_path / "runs")
+    main_result.run_pending(TINY, results, tmp_path / "runs", final_call=True)
+    assert [(kw["whole_iterations"], kw["unlogged_iteration_s"]) for kw in kws] == [
+        (False, 0.0), (True, pytest.approx(55.0))]
+
+
 def test_no_evaluation_starts_that_the_logged_ones_say_would_overrun(tmp_path):
     results = tmp_path / "results"
     results.mkdir()

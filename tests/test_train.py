@@ -1,5 +1,6 @@
 """The GRPO training loop end to end on the tiny preset (2-core CPU sized)."""
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -348,8 +349,10 @@ def test_the_iteration_estimate_is_the_longest_logged_until_its_programs_ran_her
     del log[2]["update_compile_s"]
     trainer.pending = {"stats": None}  # a collection snapshot: the whole iteration, to be safe
     assert estimate(True) == 300.0
+    assert train.Trainer._iteration_estimate(trainer, 900.0) == 300.0  # logged: the guess is not used
     trainer.log = SimpleNamespace(read=lambda: [])
     assert estimate(False) == 0.0  # nothing logged: nothing known, the iteration starts
+    assert train.Trainer._iteration_estimate(trainer, 900.0) == 900.0  # unless the caller guesses
 
 
 def test_whole_iterations_start_none_that_would_not_end_in_time(tiny_run, tmp_path, monkeypatch):
@@ -363,6 +366,15 @@ def test_whole_iterations_start_none_that_would_not_end_in_time(tiny_run, tmp_pa
     assert train.train(cfg, tmp_path, resume=True, deadline=time.monotonic() + 3600, whole_iterations=True) == []
     monkeypatch.setattr(train.Trainer, "iteration", lambda self, it: {"iteration": it})
     assert train.train(cfg, tmp_path, resume=True, deadline=time.monotonic() + 3600) == [{"iteration": 2}]
+
+
+def test_whole_iterations_of_a_run_that_logged_none_go_by_the_callers_guess(tmp_path, monkeypatch):
+    monkeypatch.setattr(train.Trainer, "iteration", lambda self, it: {"iteration": it})
+    cfg = dataclasses.replace(train.tiny(), iterations=1)
+    run = functools.partial(train.train, cfg, resume=True, deadline=time.monotonic() + 600, whole_iterations=True,
+                            compile_ahead=False)
+    assert run(tmp_path / "a", unlogged_iteration_s=1e6) == []  # the guess says it would not end in time
+    assert run(tmp_path / "b", unlogged_iteration_s=60.0) == [{"iteration": 0}]
 
 
 def test_runs_that_differ_in_seed_share_the_compiled_scorer():

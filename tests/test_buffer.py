@@ -53,8 +53,16 @@ def test_add_batch_and_schema_check(tmp_path):
     np.testing.assert_array_equal(buf.get(np.arange(6))["seq"], np.arange(6))
     bad = group(0, 0)
     bad["memory"] = np.zeros((9, 16), np.float32)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"memory: shape \(9, 16\) != \(8, 16\)"):
         buf.add(bad, 0)
+    bad["memory"] = np.zeros((1, 16), np.float32)  # numpy would broadcast this one into (8, 16) silently
+    with pytest.raises(ValueError, match=r"memory: shape \(1, 16\) != \(8, 16\)"):
+        buf.add(bad, 0)
+    missing = group(0, 0)
+    del missing["goal"]
+    with pytest.raises(ValueError, match="group keys"):
+        buf.add(missing, 0)
+    assert len(buf) == 6  # nothing of the refused groups was stored
 
 
 def test_eviction_by_episode(tmp_path):

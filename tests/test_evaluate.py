@@ -20,13 +20,32 @@ def test_evaluate_writes_metrics_tables_and_pictures(tmp_path):
     *_, step = evaluate._setup(tiny(), ("cluttered-easy:0",), cfg)
     assert step._cache_size() == 1  # one compilation for every tick of both seeds
     assert summary["episodes"] == 4 and set(summary["per_seed"]) == {1, 2} and summary["precision"] == "float32"
-    for m in summary["per_seed"].values():
-        assert 0.0 <= m["success_rate"] <= 1.0 and 0.0 <= m["spl"] <= m["success_rate"] + 1e-9
-        assert m["collisions_per_episode"] >= 0.0
     records = json.loads((tmp_path / "episodes.json").read_text())
     assert len(records) == 4 and all(r["done"] for r in records)  # 1 s timeout reached
+    for seed, m in summary["per_seed"].items():  # the summary is the saved episodes' means
+        rs = [r for r in records if r["seed"] == seed]
+        assert m["success_rate"] == pytest.approx(np.mean([r["success"] for r in rs]), abs=1e-12)
+        assert m["spl"] == pytest.approx(np.mean([r["spl"] for r in rs]), abs=1e-12)
+        assert m["collisions_per_episode"] == pytest.approx(np.mean([r["collisions"] for r in rs]), abs=1e-12)
     assert "| mean | 4 |" in (tmp_path / "summary.md").read_text()
     assert list(tmp_path.glob("bundle_seed1_tick0.png"))
+
+
+def test_aggregate_by_hand():
+    rec = lambda seed, success, spl, collisions: {"seed": seed, "success": success, "spl": spl, "collisions": collisions}
+    records = [rec(1, 1.0, 0.8, 0), rec(1, 0.0, 0.0, 3), rec(2, 1.0, 0.5, 2), rec(2, 1.0, 1.0, 0), rec(2, 0.0, 0.0, 1)]
+    out = evaluate.aggregate(records)
+    assert out["episodes"] == 5 and list(out["per_seed"]) == [1, 2]
+    s1, s2 = out["per_seed"][1], out["per_seed"][2]
+    assert (s1["episodes"], s1["success_rate"], s1["spl"], s1["collisions_per_episode"], s1["collision_episode_fraction"]) \
+        == (2, 0.5, pytest.approx(0.4), 1.5, 0.5)
+    assert (s2["episodes"], s2["success_rate"], s2["spl"], s2["collisions_per_episode"], s2["collision_episode_fraction"]) \
+        == (3, pytest.approx(2 / 3), pytest.approx(0.5), 1.0, pytest.approx(2 / 3))
+    # the mean is over seeds, not episodes: SR (1/2 + 2/3) / 2, not 3/5
+    assert out["mean"]["success_rate"] == pytest.approx(7 / 12)
+    assert out["mean"]["spl"] == pytest.approx(0.45)
+    assert out["mean"]["collisions_per_episode"] == pytest.approx(1.25)
+    assert out["mean"]["collision_episode_fraction"] == pytest.approx(7 / 12)
 
 
 def test_batch_sizes_halve_down_to_the_smallest_batch():

@@ -42,12 +42,12 @@ def test_reward_metrics():
 
 
 def test_ratio_one_gives_minus_mean_advantage():
-    r = jax.random.normal(jax.random.key(0), (3, 16))
-    a = group_advantages(r)
+    a = jnp.arange(48.0).reshape(3, 16) / 10  # mean 2.35: not zero-mean, so sign and scale show
     logp = jax.random.normal(jax.random.key(1), (3, 16)) * 50
     loss, m = grpo_loss(logp, logp, a, CFG)
-    assert float(loss) == pytest.approx(-float(a.mean()), abs=1e-7)
-    assert abs(float(loss)) < 1e-6
+    assert float(loss) == pytest.approx(-2.35, rel=1e-6)
+    loss_normalised, _ = grpo_loss(logp, logp, group_advantages(jax.random.normal(jax.random.key(0), (3, 16))), CFG)
+    assert abs(float(loss_normalised)) < 1e-6  # group-normalised advantages have zero mean
     assert float(m["clip_fraction"]) == 0.0 and float(m["approx_kl"]) == 0.0
     assert float(m["ratio_min"]) == float(m["ratio_max"]) == 1.0
 

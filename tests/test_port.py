@@ -405,7 +405,10 @@ def test_non_finite_and_integer_weights_are_named(tmp_path, tiny_sd):
     torch.save(to_torch(ints), tmp_path / "int.ckpt")
     with pytest.raises(CheckpointError, match=r"not floating point: input_embed.bias \(int64\)"):
         load_policy(tmp_path / "int.ckpt", **TINY_KW)
-    load_policy(tmp_path / "nan.ckpt", strict=False, **TINY_KW)  # non-strict reads what is there
+    _, params = load_policy(tmp_path / "nan.ckpt", strict=False, **TINY_KW)  # non-strict reads what is there
+    back = flax_to_torch(params)
+    assert np.isnan(back["decoder.layers.1.linear1.weight"][0, 0]) and np.isinf(back["critic_head.bias"]).all()
+    np.testing.assert_array_equal(back["decoder.layers.1.linear1.weight"], bad["decoder.layers.1.linear1.weight"])
 
 
 def test_convert_export_round_trip(tmp_path, tiny_sd, tiny_ckpt):

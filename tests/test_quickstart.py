@@ -17,9 +17,12 @@ def test_quickstart_tiny_end_to_end(tmp_path, capsys):
     assert quickstart.main(["--tiny", "--out", str(out), "--eval-scenes", "cluttered-easy:0",
                             "--eval-episodes", "2", "--max-time", "1"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    for phase in ("before", "after"):
+    for phase in ("before", "after"):  # the table's figures are the phase's saved episodes' means
         assert set(summary[phase]) == set(quickstart.METRICS)
-        assert 0.0 <= summary[phase]["success_rate"] <= 1.0 and summary[phase]["collisions_per_episode"] >= 0.0
+        records = json.loads((out / phase / "episodes.json").read_text())
+        assert len(records) == 2
+        for key, field in (("success_rate", "success"), ("spl", "spl"), ("collisions_per_episode", "collisions")):
+            assert summary[phase][key] == pytest.approx(np.mean([r[field] for r in records]), abs=1e-12)
     assert summary["episodes"] == 2 and summary["smoke_run"] is True
     assert (out / "train" / "metrics.png").exists() and (out / "before_after.png").exists()
     assert list((out / "before").glob("bundle_*.png"))

@@ -526,7 +526,7 @@ def test_mesh_formats_scale_and_up(tmp_path, ext):
     z_up = load_mesh(path)
     assert np.ptp(z_up.tri[z_up.tri_valid][..., 2]) == pytest.approx(200.0, abs=1e-3)
     (tmp_path / "junk.obj").write_bytes(b"\x00\x01garbage")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"junk\.obj.*(cannot read mesh|no triangles read)"):
         load_mesh(tmp_path / "junk.obj")
     with pytest.raises(ValueError, match="up axis"):
         load_mesh(path, up="x")

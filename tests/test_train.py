@@ -393,10 +393,9 @@ def test_stored_log_probs_need_the_collection_and_update_to_compute_alike(collec
     with pytest.raises(ValueError, match="old_logp='stored'"):
         dataclasses.replace(base, collect=dataclasses.replace(base.collect, precision=collect_p),
                             update=dataclasses.replace(base.update, precision=update_p))
-    recomputed = dataclasses.replace(base.grpo, old_logp="recomputed")
-    cfg = dataclasses.replace(base, grpo=recomputed, collect=dataclasses.replace(base.collect, precision=collect_p),
-                              update=dataclasses.replace(base.update, precision=update_p))
-    assert cfg.collect.precision == collect_p
+    recomputed = dataclasses.replace(base.grpo, old_logp="recomputed")  # builds: the update recomputes them
+    dataclasses.replace(base, grpo=recomputed, collect=dataclasses.replace(base.collect, precision=collect_p),
+                        update=dataclasses.replace(base.update, precision=update_p))
 
 
 def test_dispatch_ahead_takes_the_next_item_before_reading_the_last():

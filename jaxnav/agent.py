@@ -262,8 +262,8 @@ class Agent:
         in ``rgb`` or ``goal`` is a ValueError naming the envs (non-finite depth is NavDP's 0).
         """
         if (self.config.image_size, self.config.memory_size) != (cfg.image_size, cfg.memory_size):
-            raise ValueError("AgentConfig image_size/memory_size must match the PolicyConfig's "
-                             "(use AgentConfig.for_policy)")
+            raise ValueError(f"AgentConfig (image_size, memory_size) = {(self.config.image_size, self.config.memory_size)} "
+                             f"must match the PolicyConfig's {(cfg.image_size, cfg.memory_size)} (use AgentConfig.for_policy)")
         check_finite(rgb=rgb, goal=goal)
         return _step(self, params, cfg, state, rgb, depth, goal, key, reset_mask)
 

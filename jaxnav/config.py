@@ -52,7 +52,8 @@ class PolicyConfig:
         if self.image_size % self.vit.patch:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch {self.vit.patch}")
         if self.token_dim % self.heads or self.token_dim % self.vit.heads:
-            raise ValueError("token_dim must be divisible by heads and vit.heads")
+            raise ValueError(f"token_dim ({self.token_dim}) must be divisible by heads ({self.heads}) "
+                             f"and vit.heads ({self.vit.heads})")
 
     @property
     def grid(self) -> int:

@@ -19,13 +19,13 @@ its gradient is accumulated over micro-batches of ``UpdateConfig.micro_groups`` 
 
 Devices: a 1-D mesh ``('data',)`` over all devices; the group axis M is sharded, the state
 replicated, and XLA's partitioner all-reduces the gradient of the (sharded) mean loss. The
-same function serves 1 or N devices. Several hosts: call `initialize_distributed` first and
-feed each process's share of every minibatch through `shard_batches`.
+same function serves 1 or N devices of one host (`Trainer` feeds it so). Several hosts are not wired
+into `Trainer`: `shard_batches` builds the global minibatches from each process's share (tested
+with one process), and the processes would need `jax.distributed.initialize()` first.
 """
 from __future__ import annotations
 
 import functools
-import os
 from dataclasses import dataclass
 
 import jax
@@ -120,21 +120,6 @@ def shard_batches(batches, mesh: Mesh):
     """Global arrays from each process's share of the groups ([S, M / processes, ...])."""
     sharding = batch_sharding(mesh)
     return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batches)
-
-
-def initialize_distributed() -> bool:
-    """``jax.distributed.initialize()`` when ``JAX_COORDINATOR_ADDRESS`` is set.
-
-    ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` give the process count and rank; without
-    them JAX detects the cluster (SLURM, Open MPI, ...). Call before any other JAX use.
-    Returns whether it initialised.
-    """
-    if not os.environ.get("JAX_COORDINATOR_ADDRESS"):
-        return False
-    ints = {k: int(os.environ[e]) for k, e in (("num_processes", "JAX_NUM_PROCESSES"),
-                                                ("process_id", "JAX_PROCESS_ID")) if e in os.environ}
-    jax.distributed.initialize(**ints)
-    return True
 
 
 def _to_micro(x, n_micro: int):

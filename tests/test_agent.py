@@ -163,7 +163,7 @@ def test_agent_step_on_tiny_policy():
     np.testing.assert_array_equal(chosen, agent.stop_rule(out.trajectories, out.critic, out.best, -3.0))
     state, _, _ = bot.step(params, cfg, state, rgb[::-1], depth, goal, jax.random.key(2))
     np.testing.assert_allclose(state.frames[:, 0], agent.process_rgb(rgb, bot.config), atol=1e-7)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"\(224, 8\) must match the PolicyConfig's \(28, 2\)"):
         Agent().step(params, cfg, state, rgb, depth, goal, jax.random.key(1))
     bad_goal = goal.copy()
     bad_goal[1, 0] = np.nan

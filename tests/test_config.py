@@ -40,3 +40,5 @@ def test_inconsistent_widths_are_rejected():
         config.PolicyConfig(token_dim=128)
     with pytest.raises(ValueError, match="multiple of patch"):
         config.PolicyConfig(image_size=100)
+    with pytest.raises(ValueError, match=r"token_dim \(384\) must be divisible by heads \(7\) and vit.heads \(6\)"):
+        config.PolicyConfig(heads=7)

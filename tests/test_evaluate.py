@@ -195,6 +195,13 @@ def test_shipped_episode_files_are_unchanged():
     assert h.hexdigest() == SHIPPED_EPISODES_SHA256  # the main result's episodes: never regenerate them
 
 
+def test_the_generator_still_writes_the_shipped_episode_files(tmp_path):
+    written = evaluate.write_split_episodes(tmp_path)
+    assert sorted(p.name for p in written) == sorted(p.name for p in evaluate.EPISODES_DIR.glob("*.npy"))
+    for p in written:  # else the shipped files are no longer reproducible from the generator (keep them all the same)
+        assert p.read_bytes() == (evaluate.EPISODES_DIR / p.name).read_bytes(), p.name
+
+
 def test_named_splits_read_their_shipped_episode_files():
     from jaxnav.envs import load_scene
     from mjx_envs.scene import episodes as ep

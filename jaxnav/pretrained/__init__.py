@@ -8,7 +8,6 @@ from __future__ import annotations
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
-NAVDP_SMALL = ROOT / "navdp_small"
 
 
 def path(name: str = "navdp_small") -> Path:

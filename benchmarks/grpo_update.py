@@ -34,7 +34,7 @@ from benchmarks.sampling import median_time, peak_memory_gib
 from jaxnav import freeze, sampler, update
 from jaxnav.config import policy_preset
 from jaxnav.grpo import GRPOConfig
-from jaxnav.model.navdp import init_params
+from jaxnav.model.navdp import random_params
 
 
 def make_batches(cfg, grpo_cfg: GRPOConfig, params, minibatches: int, groups: int, seed: int = 0) -> dict:
@@ -121,14 +121,14 @@ def main(argv=None):
 
     cfg = policy_preset(args.preset)
     grpo_cfg = GRPOConfig(k_prime=args.k_prime, minibatch_groups=args.minibatch_groups, freeze=args.freeze)
-    params = init_params(cfg, jax.random.key(0))
+    params = random_params(cfg)
     batches = make_batches(cfg, grpo_cfg, params, args.minibatches, args.samples)
     n_train = freeze.count_trainable(params, freeze.trainable_mask(params, args.freeze))
     variants = [("full", cfg, grpo_cfg, params)]
     if args.cache_probe:
         top = cfg.replace(decoder_depth=freeze.PRESETS[args.freeze] or cfg.decoder_depth)
         variants.append(("top only", top, dataclasses.replace(grpo_cfg, freeze="FT-All"),
-                         init_params(top, jax.random.key(0))))
+                         random_params(top)))
         cache_mib = args.samples * args.k_prime * cfg.predict_size * cfg.token_dim * 2 / 2**20
         print(f"A bf16 cache of the frozen layers' output: {cache_mib:.2f} MiB per group")
     dev = jax.devices()[0]

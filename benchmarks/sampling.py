@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from jaxnav import sampler
 from jaxnav.config import PolicyConfig, policy_preset
-from jaxnav.model.navdp import init_params
+from jaxnav.model.navdp import random_params
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "RESULTS.md"
@@ -275,8 +275,9 @@ def main(argv=None):
     dev = jax.devices()[0]
     on_gpu = dev.platform == "gpu"
     precisions = (args.precisions or ("float32,tf32,bf16" if on_gpu else "float32")).split(",")
-    params = init_params(cfg, jax.random.key(0))
+    params = random_params(cfg)
     by_precision = {p: sampler.cast_params(params, p) for p in precisions}
+    stage("random weights drawn (host) and cast")
     if args.breakdown:
         return report_breakdown(cfg, by_precision, batches, g, args, dev)
     rate = matmul_rate() if on_gpu else None

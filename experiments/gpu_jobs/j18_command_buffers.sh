@@ -6,7 +6,7 @@ source experiments/gpu_jobs/env.sh
 CB=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
 ( for flags in "" "$CB"; do
     echo "== XLA_FLAGS='$flags': sampler, B = 1"
-    XLA_FLAGS="$flags" timeout 100 python -m benchmarks.sampling --batches 1 --precisions bf16 --torch-batches "" --reps 10
+    XLA_FLAGS="$flags" timeout 150 python -m benchmarks.sampling --batches 1 --precisions bf16 --torch-batches "" --reps 10
   done
   for flags in "" "$CB"; do
     echo "== XLA_FLAGS='$flags': env step, B = 16"

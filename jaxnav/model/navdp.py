@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
@@ -206,6 +207,36 @@ def dummy_inputs(cfg: PolicyConfig, batch: int = 1):
 def init_params(cfg: PolicyConfig, key: jax.Array) -> dict:
     """Randomly initialised parameters (the bare tree, without the ``"params"`` level)."""
     return jax.jit(lambda k: NavDP(cfg).init(k, *dummy_inputs(cfg))["params"])(key)
+
+
+def random_params(cfg: PolicyConfig, seed: int = 0) -> dict:
+    """Random parameters at the scales of the model's initialisers, drawn on the host, for speed
+    figures that need weights of the right shapes but not `init_params`' values. That one compiles
+    every initialiser (over 4,000 fusions at NavDP size: about 45 s on a 2-core CPU); this takes
+    seconds. Plain normals stand in for flax's truncated LeCun normal, same variance. A leaf
+    of a kind not listed raises, so a new initialiser in the model is not drawn at a guessed scale."""
+    rng = np.random.default_rng(seed)
+
+    def draw(path, leaf):
+        name, shape = path[-1].key, leaf.shape
+        if name in ("bias", "in_proj_bias", "mask_token"):
+            value = np.zeros(shape)
+        elif name == "scale":
+            value = np.ones(shape)
+        elif name == "gamma":
+            value = np.full(shape, 0.1)
+        elif name in ("pos_embed", "embedding", "cls_token"):
+            value = rng.normal(0.0, 1e-6 if name == "cls_token" else 0.02, shape)
+        elif name == "kernel":  # lecun normal over the input dims: (in, out) or (kh, kw, in, out)
+            value = rng.normal(0.0, 1.0 / math.sqrt(math.prod(shape[:-1])), shape)
+        elif name == "in_proj_weight":  # xavier uniform over (3 dim, dim)
+            limit = math.sqrt(6.0 / sum(shape))
+            value = rng.uniform(-limit, limit, shape)
+        else:
+            raise ValueError(f"random_params: no rule for parameter {jax.tree_util.keystr(path)} {shape}")
+        return jnp.asarray(value, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(draw, param_shapes(cfg))
 
 
 def param_shapes(cfg: PolicyConfig) -> dict:

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import jax
 
-from jaxnav.config import tiny
+from jaxnav.config import policy_preset, tiny
 from jaxnav.model import navdp
 
 CFG = tiny()
@@ -38,3 +38,12 @@ def test_random_params_refuse_a_parameter_they_have_no_rule_for(monkeypatch):
     monkeypatch.setattr(navdp, "param_shapes", lambda cfg: {"head": {"alpha": jax.ShapeDtypeStruct((3,), np.float32)}})
     with pytest.raises(ValueError, match=r"no rule for parameter \['head'\]\['alpha'\] \(3,\)"):
         navdp.random_params(CFG)
+
+
+def test_random_params_cover_every_parameter_at_navdp_size():
+    """What the speed benchmarks draw: no NavDP-size leaf lacks a rule, shapes and dtypes as the model's."""
+    shapes = navdp.param_shapes(policy_preset("navdp"))
+    drawn = navdp.random_params(policy_preset("navdp"))
+    assert jax.tree.structure(drawn) == jax.tree.structure(shapes)
+    for a, s in zip(jax.tree.leaves(drawn), jax.tree.leaves(shapes)):
+        assert a.shape == s.shape and a.dtype == s.dtype and bool(np.isfinite(a).all())

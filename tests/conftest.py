@@ -1,23 +1,25 @@
-"""Test-session settings: a persistent XLA compilation cache shared by the tests.
+"""Test-session settings: an opt-in persistent XLA compilation cache (``JAXNAV_TEST_CACHE=DIR``).
 
-Several tests build the same jitted programs again (new closures over the same config);
-the cache turns their recompilation into a lookup. (jaxlib 0.10's CPU ``executable.serialize()``
-segfaulted, in three full runs out of five, writing the entry of a collection tick that only
-``test_a_collection_cut_short_by_max_ticks_says_so`` compiled; that test now runs another test's
-program, so nothing it does writes an entry. xdist cannot rerun a crashed test under
-``--dist loadfile``, and ``--dist worksteal``, which can, ran the suite about twice as slowly.)
+The cache is off by default. jaxlib 0.10's CPU ``executable.serialize()`` segfaults now and then
+while writing the entry of a large program: it killed a worker in three full runs out of five on a
+collection tick. A worker of a later CI run died the same way (a native fault, no Python error)
+in the task tests, right after their 220-tick rollout was compiled and so written. A warm cache
+writes nothing, which hid the crashes on a development machine; a fresh CI machine writes every
+entry, and xdist cannot rerun a crashed test under ``--dist loadfile`` (``worksteal``, which can,
+ran the suite about twice as slowly). With ``JAXNAV_TEST_CACHE`` set, the tests that start
+subprocesses pass the cache on to them.
 """
 import os
 import subprocess
 import sys
-import tempfile
 
 import jax
 import pytest
 
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("JAXNAV_TEST_CACHE", os.path.join(tempfile.gettempdir(), "jaxnav-xla-cache")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+if os.environ.get("JAXNAV_TEST_CACHE"):
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAXNAV_TEST_CACHE"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
 
 LOCK_HOLDER = """
 import sys, time

@@ -54,7 +54,7 @@ def test_four_devices_match_one():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(TESTS), str(root), os.environ.get("PYTHONPATH", "")]))
     cache = jax.config.jax_compilation_cache_dir
-    if cache:  # conftest's persistent compilation cache, shared with the subprocess
+    if cache:  # conftest's opt-in persistent compilation cache, shared with the subprocess
         env |= {"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
     run = subprocess.run([sys.executable, "-c", SCRIPT], env=env, cwd=root, capture_output=True, text=True,
                          timeout=300)

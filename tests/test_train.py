@@ -128,8 +128,9 @@ def test_a_run_killed_by_sigkill_mid_checkpoint_resumes_to_the_same_parameters(t
     """A hard kill (no handler runs) as iteration 0's checkpoint starts to be written: --resume
     finishes the run with the uninterrupted run's parameters and metrics."""
     run_dir, records = tiny_run
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5")
+    env, cache = dict(os.environ), jax.config.jax_compilation_cache_dir
+    if cache:  # conftest's opt-in persistent compilation cache, shared with the subprocess
+        env |= {"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
     proc = subprocess.Popen([sys.executable, "-m", "experiments.train_grpo", "--preset", "tiny", "--out", str(tmp_path)],
                             cwd=Path(__file__).resolve().parents[1], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -2,8 +2,9 @@
 
 The cache is off by default. jaxlib 0.10's CPU ``executable.serialize()`` segfaults now and then
 while writing the entry of a large program: it killed a worker in three full runs out of five on a
-collection tick. A worker of a later CI run died the same way (a native fault, no Python error)
-in the task tests, right after their 220-tick rollout was compiled and so written. A warm cache
+collection tick. A worker of a later CI run died of a native fault (no Python error) in the task
+tests, after their 220-tick rollout had been compiled, written to the cache and run; the write is
+the likeliest cause. A warm cache
 writes nothing, which hid the crashes on a development machine; a fresh CI machine writes every
 entry, and xdist cannot rerun a crashed test under ``--dist loadfile`` (``worksteal``, which can,
 ran the suite about twice as slowly). With ``JAXNAV_TEST_CACHE`` set, the tests that start

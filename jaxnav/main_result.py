@@ -380,13 +380,14 @@ def gain_line(label: str, d: dict, by_seed: dict) -> str:
     pooled episodes and, given two or more seeds, the interval over the seeds' SR and SPL
     differences ``by_seed`` (metric -> one difference per seed), which includes the spread between
     training runs that the episode interval leaves out."""
-    p = f"{d['success_p']:.3f}" if d["success_p"] >= 1e-3 else "< 0.001"
-    line = (f"- {label} ({len(by_seed['success_rate'])} paired seeds, {d['episodes']} paired episodes): "
-            f"SR {_ci(d['success_rate'], 100, '+.1f')} points, McNemar p = {p} ({d['wins']} episodes only GRPO-FT5 "
+    p = f"= {d['success_p']:.3f}" if d["success_p"] >= 1e-3 else "< 0.001"
+    seeds = len(by_seed["success_rate"])
+    line = (f"- {label} ({seeds} paired seed{'s' * (seeds != 1)}, {d['episodes']} paired episodes): "
+            f"SR {_ci(d['success_rate'], 100, '+.1f')} points, McNemar p {p} ({d['wins']} episodes only GRPO-FT5 "
             f"succeeded in, {d['losses']} only pretrained); SPL {_ci(d['spl'], 100, '+.1f')} points; collisions / "
             f"episode {_ci(d['collisions_per_episode'], 1, '+.2f')}; episodes with a collision "
             f"{_ci(d['collision_episode_fraction'], 100, '+.1f')} points")
-    if len(by_seed["success_rate"]) > 1:
+    if seeds > 1:
         line += (f"; over the seeds' differences: SR {_ci(t_interval(by_seed['success_rate']), 100, '+.1f')} points, "
                  f"SPL {_ci(t_interval(by_seed['spl']), 100, '+.1f')} points")
     return line

@@ -58,8 +58,8 @@ def test_tiny_protocol_runs_resumes_and_tabulates(tmp_path):
     summary = json.loads((main_result.eval_dir(results, done[-1]) / "summary.json").read_text())
     assert summary["episodes_per_scene"] == 2 and summary["seeds"] == [7] and len(summary["policy_digest"]) == 64
     assert f"| {summary['device']}, {summary['seconds'] / 60:.1f} |" in text
-    assert "cluttered-easy / a (1 paired seeds, 2 paired episodes): SR" in text
-    assert "cluttered-easy / b (1 paired seeds, 2 paired episodes): SR" in text
+    assert "cluttered-easy / a (1 paired seed, 2 paired episodes): SR" in text
+    assert "cluttered-easy / b (1 paired seed, 2 paired episodes): SR" in text
     assert "| cluttered-easy / a | cluttered-easy:0 | 2 |" in text and "| cluttered-easy / b | cluttered-easy:1 | 2 |" in text
     assert "| cluttered-easy / a | pretrained | 7 |" in text and "| cluttered-easy / b | grpo-ft5 | 7 |" in text
     doc = tmp_path / "RESULTS.md"

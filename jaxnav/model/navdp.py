@@ -12,6 +12,7 @@ per observation, the time token's once per step, then the decoder per candidate.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -204,9 +205,11 @@ def dummy_inputs(cfg: PolicyConfig, batch: int = 1):
             jnp.zeros((batch, cfg.predict_size, cfg.action_dim)), jnp.zeros((), jnp.int32))
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def init_params(cfg: PolicyConfig, key: jax.Array) -> dict:
-    """Randomly initialised parameters (the bare tree, without the ``"params"`` level)."""
-    return jax.jit(lambda k: NavDP(cfg).init(k, *dummy_inputs(cfg))["params"])(key)
+    """Randomly initialised parameters (the bare tree, without the ``"params"`` level); compiled once
+    per config, not once per call."""
+    return NavDP(cfg).init(key, *dummy_inputs(cfg))["params"]
 
 
 def random_params(cfg: PolicyConfig, seed: int = 0) -> dict:

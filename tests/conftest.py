@@ -3,11 +3,12 @@
 The cache is off by default. jaxlib 0.10's CPU ``executable.serialize()`` segfaults now and then
 while writing the entry of a large program: it killed a worker in three full runs out of five on a
 collection tick. A worker of a later CI run died of a native fault (no Python error) in the task
-tests, after their 220-tick rollout had been compiled, written to the cache and run; the write is
-the likeliest cause. A warm cache
+tests, after their 220-tick rollout had been compiled, written to the cache and run. A warm cache
 writes nothing, which hid the crashes on a development machine; a fresh CI machine writes every
 entry, and xdist cannot rerun a crashed test under ``--dist loadfile`` (``worksteal``, which can,
-ran the suite about twice as slowly). With ``JAXNAV_TEST_CACHE`` set, the tests that start
+ran the suite about twice as slowly). The cache is not the only cause: with it off, a clean-clone
+run on 2026-12-25 lost a worker to a segfault inside XLA's CPU compile of that rollout
+(``backend_compile_and_load``, ``test_expert_episodes_nan_action_and_auto_reset``). With ``JAXNAV_TEST_CACHE`` set, the tests that start
 subprocesses pass the cache on to them.
 """
 import os

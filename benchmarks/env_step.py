@@ -8,8 +8,7 @@ full ticks (``VmapWrapper(AutoResetWrapper(PointGoal))``), and the parts alone: 
 MPC (``advance``), camera (``observe``), and within ``advance`` the MPC solves and the MJX
 physics steps of one tick each alone. With several ``--camera-traces`` each batch runs every
 camera trace (``CameraConfig.trace``) in the same process: the full tick's ratio against the first,
-and whether its first depth images equal the first trace's; the physics and MPC parts, which no
-trace changes, are timed once per batch (with the first trace) and repeated on the later rows. ``open loops``: the compiled tick's
+and whether its first depth images equal the first trace's. ``open loops``: the compiled tick's
 while loops without a known trip count (`open_loops`).
 """
 from __future__ import annotations
@@ -29,7 +28,6 @@ from mjx_envs.scene.families import make_scene
 from mjx_envs.task import PointGoal, PointGoalConfig
 from mjx_envs.wrappers import AutoResetWrapper, VmapWrapper
 
-DRIVE_PARTS = ("physics+mpc", "mpc", "physics")  # the parts no camera trace changes
 AHEAD = jnp.stack([jnp.linspace(0.2, 4.8, 24), jnp.zeros(24), jnp.zeros(24)], -1)
 
 
@@ -65,42 +63,36 @@ def _rates(fn, state, ticks: int, windows: int) -> list[float]:
 
 
 def bench(family: str, batch: int, ticks: int, mpc_unroll: bool = False, windows: int = 3,
-          camera_trace: str = "tiles", parts: dict | None = None) -> dict:
+          camera_trace: str = "tiles") -> dict:
     """Median ticks/s of the full tick and of each part over ``windows`` windows; ``full_range`` the
     full tick's lowest and highest window; ``open_loops`` those of the compiled full tick; ``depth``
-    the first tick's depth images. The physics and MPC parts do not depend on the camera trace:
-    ``parts``, an earlier call's result for the same batch, reuses its figures for them."""
+    the first tick's depth images."""
     scenes, pools = _batch(family, batch)
     cfg = PointGoalConfig(mpc=mpc.MPCConfig(unroll=mpc_unroll), camera=camera.CameraConfig(trace=camera_trace))
     env = PointGoal(jax.tree.map(lambda x: np.asarray(x[0]), scenes), cfg)
     venv = VmapWrapper(AutoResetWrapper(env))
     states = jax.jit(venv.reset)(jax.random.split(jax.random.PRNGKey(0), batch), scenes, pools)
     traj = jnp.broadcast_to(AHEAD, (batch, *AHEAD.shape))
+    advance = jax.jit(lambda s: jax.vmap(env.advance)(s, traj))
+    observe = jax.jit(jax.vmap(env.observe))
+    n = env.cfg.controls_per_tick
+    paths = jax.vmap(mpc.trajectory_to_path)(traj[..., :2], states.env.pose)
+    solve = jax.vmap(lambda path, pose, u: mpc.control(env.cfg.mpc, path, pose, u))
+    control_only = jax.jit(lambda u: jax.lax.fori_loop(0, n, lambda _, u: solve(paths, states.env.pose, u), u))
+    physics_only = jax.jit(jax.vmap(lambda scene, d: jax.lax.fori_loop(
+        0, n, lambda _, d: env.physics.step(env.physics.model_for(scene), d, 0.3, 0.1)[0], d)))
     t0 = time.perf_counter()
     full = jax.jit(lambda s: venv.step(s, traj)).lower(states).compile()
     depth = np.asarray(full(states).env.obs.depth)
     compile_s = time.perf_counter() - t0
     windows_of = {"full": _rates(full, states, ticks, windows),
-                  "camera": _rates(jax.jit(jax.vmap(env.observe)), states.env, ticks, windows)}
-    medians = {k: float(np.median(v)) for k, v in windows_of.items()}
-    drive = {k: parts[k] for k in DRIVE_PARTS} if parts else _drive_rates(env, states.env, traj, ticks, windows)
+                  "physics+mpc": _rates(advance, states.env, ticks, windows),
+                  "camera": _rates(observe, states.env, ticks, windows),
+                  "mpc": _rates(control_only, states.env.controls, ticks, windows),
+                  "physics": _rates(lambda d: physics_only(states.env.scene, d), states.env.data, ticks, windows)}
     return {"batch": batch, "compile_s": compile_s, "full_range": (min(windows_of["full"]), max(windows_of["full"])),
-            "open_loops": open_loops(full.as_text()), "depth": depth, **medians, **drive}
-
-
-def _drive_rates(env: PointGoal, state, traj, ticks: int, windows: int) -> dict:
-    """Median ticks/s of physics + MPC (``advance``), and of one tick's MPC solves and MJX physics steps alone."""
-    n = env.cfg.controls_per_tick
-    advance = jax.jit(lambda s: jax.vmap(env.advance)(s, traj))
-    paths = jax.vmap(mpc.trajectory_to_path)(traj[..., :2], state.pose)
-    solve = jax.vmap(lambda path, pose, u: mpc.control(env.cfg.mpc, path, pose, u))
-    control_only = jax.jit(lambda u: jax.lax.fori_loop(0, n, lambda _, u: solve(paths, state.pose, u), u))
-    physics_only = jax.jit(jax.vmap(lambda scene, d: jax.lax.fori_loop(
-        0, n, lambda _, d: env.physics.step(env.physics.model_for(scene), d, 0.3, 0.1)[0], d)))
-    windows_of = {"physics+mpc": _rates(advance, state, ticks, windows),
-                  "mpc": _rates(control_only, state.controls, ticks, windows),
-                  "physics": _rates(lambda d: physics_only(state.scene, d), state.data, ticks, windows)}
-    return {k: float(np.median(v)) for k, v in windows_of.items()}
+            "open_loops": open_loops(full.as_text()), "depth": depth,
+            **{k: float(np.median(v)) for k, v in windows_of.items()}}
 
 
 def main(argv=None):
@@ -125,7 +117,7 @@ def main(argv=None):
     for b in batches:
         first = None
         for trace in args.camera_traces:
-            r = bench(args.family, b, ticks, args.mpc_unroll, args.windows, trace, first)
+            r = bench(args.family, b, ticks, args.mpc_unroll, args.windows, trace)
             if first is None:
                 first = r
             same = "yes" if np.array_equal(r["depth"], first["depth"]) else "no"

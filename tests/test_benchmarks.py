@@ -120,7 +120,6 @@ def test_env_step_benchmark_reports_medians_over_windows_per_camera_trace(capsys
     rows = [line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("     1 ")]
     assert [r[1] for r in rows] == ["tiles", "dense"] and rows[0][3] == "1.00x"
     assert [r[4] for r in rows] == ["yes", "yes"]  # the same depth images
-    assert rows[0][7] == rows[1][7] and rows[0][9:11] == rows[1][9:11]  # physics and MPC timed once per batch
     for r in rows:
         lo, hi = (float(x) for x in r[5].split("-"))
         assert lo - 0.05 <= float(r[2]) <= hi + 0.05 and all(float(x) > 0 for x in r[2:3] + r[6:-1])
